@@ -1,0 +1,1 @@
+"""IBVS companion: robust NMPC visual servoing for MAVLink quadrotors."""

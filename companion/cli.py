@@ -1,0 +1,40 @@
+"""``companion`` command line: one entry point, one subcommand per job.
+
+Each subcommand lives next to the code it drives and exposes ``main(argv) -> int``; this module
+only dispatches, so ``companion --help`` stays cheap (no CasADi or OpenCV import).
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "features": ("companion.vision.features_cli", "detect the target and print s for one image"),
+    "design": ("companion.control.design_cli", "offline robust-NMPC design (K, P, eps, L)"),
+}
+
+
+def _usage() -> str:
+    lines = ["usage: companion <command> [options]", "", "commands:"]
+    lines += [f"  {name:<10} {help_}" for name, (_, help_) in SUBCOMMANDS.items()]
+    lines.append("\n`companion <command> --help` describes each command's options.")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Dispatch ``companion <command> ...``; returns the process exit code."""
+    args = sys.argv[1:] if argv is None else argv
+    if not args or args[0] in ("-h", "--help"):
+        print(_usage())
+        return 0 if args else 2
+    name, rest = args[0], args[1:]
+    if name not in SUBCOMMANDS:
+        print(f"companion: unknown command '{name}'\n\n{_usage()}", file=sys.stderr)
+        return 2
+    module = importlib.import_module(SUBCOMMANDS[name][0])
+    return int(module.main(rest))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Bundled Python SITL: a PX4-like quadrotor with a camera, over MAVLink/UDP."""

@@ -1,0 +1,1 @@
+"""The SITL's MAVLink endpoint: UDP links, telemetry streams, commands, parameters, signing."""

@@ -1,0 +1,313 @@
+"""The vehicle's MAVLink face: two UDP links (API and GCS), the autopilot and camera components.
+
+``poll(t)`` handles everything that arrived (commands, setpoints, parameters, time sync) and
+``publish(t)`` sends the streams that are due. Bad input never raises: it is counted per link
+and per reason (``dropped``), and the vehicle keeps flying.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter
+from collections.abc import Iterable
+from dataclasses import dataclass
+from typing import Any
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from sitl.config import MavlinkConfig
+from sitl.mavlink.commands import (
+    ACCEPTED,
+    UNSUPPORTED,
+    AutopilotCommands,
+    Command,
+    _as_int,
+    decode_custom_mode,
+)
+from sitl.mavlink.params import ParamServer
+from sitl.mavlink.telemetry import BUILDERS, MSG_ID_TO_NAME, StreamScheduler, WorldView
+from sitl.mavlink.udp import UdpLink, parse_host_port
+
+log = logging.getLogger("sitl.mavlink")
+
+AUTOPILOT_COMPONENT = mavlink.MAV_COMP_ID_AUTOPILOT1
+CAMERA_COMPONENT = mavlink.MAV_COMP_ID_CAMERA
+CAPABILITIES = (
+    mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+    | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+    | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+)
+FLIGHT_SW_VERSION = (1 << 24) | (16 << 16) | (0 << 8) | 255  # "1.16.0 release", like PX4's encoding
+STATUSTEXT_LEN = 50
+
+
+@dataclass(frozen=True)
+class CameraAdvert:
+    """What the camera component tells a GCS (CAMERA_INFORMATION, VIDEO_STREAM_INFORMATION)."""
+
+    vendor: str
+    model: str
+    focal_length_mm: float
+    sensor_size_mm: tuple[float, float]
+    resolution: tuple[int, int]
+    frame_rate_hz: float
+    uri: str
+    hfov_deg: int
+
+
+def _targets_us(msg: Any, system_id: int, components: Iterable[int]) -> bool:
+    ts = getattr(msg, "target_system", 0)
+    tc = getattr(msg, "target_component", 0)
+    return ts in (0, system_id) and (tc == 0 or tc in components)
+
+
+class MavlinkEndpoint:
+    """Owns the links; the simulation calls ``poll`` and ``publish`` once per tick."""
+
+    def __init__(
+        self,
+        cfg: MavlinkConfig,
+        instance: int,
+        world: WorldView,
+        params: ParamServer,
+        camera: CameraAdvert | None = None,
+        signing_key: bytes | None = None,
+    ) -> None:
+        self.system_id = cfg.system_id + instance
+        self.world = world
+        self.params = params
+        self.camera = camera
+        api_host, api_port = parse_host_port(cfg.api_remote)
+        gcs_host, gcs_port = parse_host_port(cfg.gcs_remote)
+        self.links: list[UdpLink] = []
+        try:
+            self.links.append(
+                UdpLink(
+                    "api",
+                    cfg.api_local_port + instance,
+                    (api_host, api_port + instance),
+                    self.system_id,
+                )
+            )
+            self.links.append(
+                UdpLink("gcs", cfg.gcs_local_port + instance, (gcs_host, gcs_port), self.system_id)
+            )
+        except OSError:
+            self.close()
+            raise
+        self._streams = {
+            self.links[0]: StreamScheduler(cfg.rates_hz),
+            self.links[1]: StreamScheduler(cfg.gcs_rates_hz),
+        }
+        if signing_key is not None:
+            for link_id, link in enumerate(self.links):
+                link.enable_signing(signing_key, link_id)
+        self.commands = AutopilotCommands(world.autopilot, cfg.home_alt_m, self)
+        self.dropped: Counter[str] = Counter()
+        self._after_ack: list[tuple[Any, Any]] = []
+        self._heartbeat_due = 0.0
+
+    # --------------------------------------------------------------------- outgoing
+    def statustext(self, severity: int, text: str) -> None:
+        """STATUSTEXT on every link, split into 50-character chunks like PX4 does."""
+        log.info("STATUSTEXT %s", text)
+        raw = text.encode("utf-8", errors="replace")
+        chunks = [raw[i : i + STATUSTEXT_LEN] for i in range(0, max(len(raw), 1), STATUSTEXT_LEN)]
+        msg_id = 0 if len(chunks) == 1 else (hash(text) & 0xFFFE) + 1
+        for link in self.links:
+            mav = link.tx(AUTOPILOT_COMPONENT)
+            for seq, chunk in enumerate(chunks):
+                mav.send(mav.statustext_encode(severity, chunk, msg_id, seq))
+
+    def publish(self, t: float) -> None:
+        world = self.world
+        for link, streams in self._streams.items():
+            names = streams.due(t)
+            if not names:
+                continue
+            mav = link.tx(AUTOPILOT_COMPONENT)
+            for name in names:
+                mav.send(BUILDERS[name](mav, world))
+                if name == "HEARTBEAT" and self.camera is not None:
+                    cam = link.tx(CAMERA_COMPONENT)
+                    cam.send(
+                        cam.heartbeat_encode(
+                            mavlink.MAV_TYPE_CAMERA,
+                            mavlink.MAV_AUTOPILOT_INVALID,
+                            0,
+                            0,
+                            mavlink.MAV_STATE_ACTIVE,
+                        )
+                    )
+
+    # StreamControl, used by the command handler. Replies are queued and sent after the
+    # COMMAND_ACK, so a client waiting for the ACK first does not miss them.
+    def send_once(self, link: UdpLink, msg_id: int) -> bool:
+        mav = _Deferred(link.tx(AUTOPILOT_COMPONENT), self._after_ack)
+        if msg_id == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            mav.send(mav.autopilot_version_encode(
+                CAPABILITIES, FLIGHT_SW_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8,
+                0x26AC, 0x0011, 0x5349544C00000000 + self.system_id,
+            ))  # fmt: skip
+            return True
+        if msg_id == mavlink.MAVLINK_MSG_ID_PROTOCOL_VERSION:
+            mav.send(mav.protocol_version_encode(200, 100, 200, [0] * 8, [0] * 8))
+            return True
+        name = MSG_ID_TO_NAME.get(msg_id)
+        if name is None:
+            return False
+        mav.send(BUILDERS[name](mav, self.world))
+        return True
+
+    def set_interval(self, link: UdpLink, msg_id: int, interval_us: float) -> bool:
+        name = MSG_ID_TO_NAME.get(msg_id)
+        if name is None:
+            return False
+        self._streams[link].set_interval(name, interval_us)
+        return True
+
+    def report_interval(self, link: UdpLink, msg_id: int) -> bool:
+        name = MSG_ID_TO_NAME.get(msg_id)
+        if name is None:
+            return False
+        mav = _Deferred(link.tx(AUTOPILOT_COMPONENT), self._after_ack)
+        mav.send(mav.message_interval_encode(msg_id, self._streams[link].interval_us(name)))
+        return True
+
+    # --------------------------------------------------------------------- incoming
+    def poll(self, t: float) -> None:
+        for link in self.links:
+            for msg in link.poll():
+                try:
+                    self._handle(t, link, msg)
+                except Exception as exc:  # one bad message must never stop the vehicle
+                    self.dropped[f"error in {msg.get_type()}"] += 1
+                    log.warning("dropped %s: %s", msg.get_type(), exc)
+
+    def _handle(self, t: float, link: UdpLink, msg: Any) -> None:
+        kind = msg.get_type()
+        ap = self.world.autopilot
+        if kind in ("HEARTBEAT", "COMMAND_ACK", "RADIO_STATUS", "NAMED_VALUE_FLOAT", "STATUSTEXT"):
+            return
+        if kind == "TIMESYNC":
+            if msg.tc1 == 0:
+                mav = link.tx(AUTOPILOT_COMPONENT)
+                mav.send(mav.timesync_encode(int(t * 1e9), msg.ts1))
+            return
+        if kind in ("COMMAND_LONG", "COMMAND_INT"):
+            self._command(t, link, msg)
+            return
+        if not _targets_us(msg, self.system_id, (AUTOPILOT_COMPONENT,)):
+            self.dropped["other system"] += 1
+            return
+        if kind == "SET_ATTITUDE_TARGET":
+            ok = ap.setpoint_attitude(
+                t, msg.type_mask, tuple(msg.q),
+                (msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate), msg.thrust,
+            )  # fmt: skip
+            if not ok:
+                self.dropped["rejected SET_ATTITUDE_TARGET"] += 1
+        elif kind == "SET_POSITION_TARGET_LOCAL_NED":
+            ok = ap.setpoint_local_ned(
+                t, msg.coordinate_frame, msg.type_mask, (msg.x, msg.y, msg.z),
+                (msg.vx, msg.vy, msg.vz), (msg.afx, msg.afy, msg.afz), msg.yaw, msg.yaw_rate,
+            )  # fmt: skip
+            if not ok:
+                self.dropped["rejected SET_POSITION_TARGET_LOCAL_NED"] += 1
+        elif kind == "SET_MODE":
+            if msg.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+                ap.command_set_mode(t, *decode_custom_mode(msg.custom_mode))
+        elif kind.startswith("PARAM_"):
+            mav = link.tx(AUTOPILOT_COMPONENT)
+            for reply in self.params.handle(msg, mav, self.statustext):
+                mav.send(reply)
+        else:
+            self.dropped[f"unhandled {kind}"] += 1
+
+    def _command(self, t: float, link: UdpLink, msg: Any) -> None:
+        if msg.target_system not in (0, self.system_id):
+            self.dropped["other system"] += 1
+            return
+        cmd = Command.from_message(msg)
+        if msg.target_component in (0, AUTOPILOT_COMPONENT):
+            result = self.commands.execute(t, cmd, link)
+            component = AUTOPILOT_COMPONENT
+        elif msg.target_component == CAMERA_COMPONENT and self.camera is not None:
+            result = self._camera_command(link, cmd)
+            component = CAMERA_COMPONENT
+        else:
+            self.dropped["other component"] += 1
+            return
+        mav = link.tx(component)
+        mav.send(
+            mav.command_ack_encode(
+                cmd.command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()
+            )
+        )
+        replies, self._after_ack[:] = list(self._after_ack), []
+        for sender, reply in replies:
+            sender.send(reply)
+
+    def _camera_command(self, link: UdpLink, cmd: Command) -> int:
+        wanted = None
+        if cmd.command == mavlink.MAV_CMD_REQUEST_MESSAGE:
+            wanted = _as_int(cmd.params[0])
+        elif cmd.command == mavlink.MAV_CMD_REQUEST_CAMERA_INFORMATION:
+            wanted = mavlink.MAVLINK_MSG_ID_CAMERA_INFORMATION
+        elif cmd.command == mavlink.MAV_CMD_REQUEST_VIDEO_STREAM_INFORMATION:
+            wanted = mavlink.MAVLINK_MSG_ID_VIDEO_STREAM_INFORMATION
+        cam = self.camera
+        assert cam is not None
+        mav = _Deferred(link.tx(CAMERA_COMPONENT), self._after_ack)
+        t_ms = int(self.world.t * 1000) & 0xFFFFFFFF
+        if wanted == mavlink.MAVLINK_MSG_ID_CAMERA_INFORMATION:
+            mav.send(mav.camera_information_encode(
+                t_ms, _fixed(cam.vendor, 32), _fixed(cam.model, 32), 1, cam.focal_length_mm,
+                cam.sensor_size_mm[0], cam.sensor_size_mm[1], cam.resolution[0], cam.resolution[1],
+                0, mavlink.CAMERA_CAP_FLAGS_HAS_VIDEO_STREAM, 0, b"",
+            ))  # fmt: skip
+            return ACCEPTED
+        if wanted == mavlink.MAVLINK_MSG_ID_VIDEO_STREAM_INFORMATION:
+            mav.send(mav.video_stream_information_encode(
+                1, 1, mavlink.VIDEO_STREAM_TYPE_RTPUDP, mavlink.VIDEO_STREAM_STATUS_FLAGS_RUNNING,
+                cam.frame_rate_hz, cam.resolution[0], cam.resolution[1], 0, 0, cam.hfov_deg,
+                b"sitl-camera", cam.uri.encode()[:160],
+            ))  # fmt: skip
+            return ACCEPTED
+        return UNSUPPORTED
+
+    def counters(self) -> dict[str, Any]:
+        """Everything received and refused, per link and per reason."""
+        out: dict[str, Any] = {"dropped": dict(self.dropped)}
+        for link in self.links:
+            c = link.counters
+            out[link.name] = {
+                "datagrams": c.datagrams, "messages": c.messages, "bad_data": c.bad_data,
+                "bad_signature": c.bad_signature, "reasons": dict(c.by_reason),
+            }  # fmt: skip
+        return out
+
+    def close(self) -> None:
+        for link in self.links:
+            link.close()
+
+
+class _Deferred:
+    """A pymavlink sender whose ``send`` queues the message instead (encoders pass through)."""
+
+    def __init__(self, mav: Any, queue: list[tuple[Any, Any]]) -> None:
+        self._mav = mav
+        self._queue = queue
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._mav, name)
+
+    def send(self, msg: Any) -> None:
+        self._queue.append((self._mav, msg))
+
+
+def _fixed(text: str, n: int) -> list[int]:
+    raw = list(text.encode()[:n])
+    return raw + [0] * (n - len(raw))

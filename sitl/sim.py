@@ -1,0 +1,234 @@
+"""The SITL main loop: one tick per physics step, in simulation time, paced to ``speed``.
+
+A tick reads top to bottom: disturbance, autopilot (on the last estimate), vehicle step,
+sensors, MAVLink streams, camera, truth log, network input. Simulation time is the only clock
+anything outside sees; the wall clock only paces the loop (``speed`` times real time, or as
+fast as possible with ``speed = inf``).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import select
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from sitl.autopilot.autopilot import Autopilot
+from sitl.autopilot.params import DEFAULT_PARAMS, validate_param
+from sitl.camera.info import camera_facts
+from sitl.camera.pinhole import intrinsics, project_points
+from sitl.camera.render import CameraRenderer
+from sitl.camera.stream import FrameStreamer, MpegTsStreamer
+from sitl.config import SitlConfig
+from sitl.mavlink.endpoint import CameraAdvert, MavlinkEndpoint
+from sitl.mavlink.params import ParamServer
+from sitl.mavlink.telemetry import HomePosition, euler_from_quat
+from sitl.truthlog import TruthLog
+from sitl.vehicle.disturbance import make_disturbance
+from sitl.vehicle.quadrotor import Quadrotor
+from sitl.vehicle.sensors import Sensors
+
+log = logging.getLogger("sitl")
+
+# Falling behind the requested speed by more than this re-anchors the pacing instead of
+# bursting to catch up (a burst would starve the client of wall time).
+MAX_LAG_S = 0.25
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    scenario: str = "ground"
+    speed: float = 1.0
+    instance: int = 0
+    camera: bool = True
+    truth_log: Path | None = None
+    truth_rate_hz: float = 50.0
+    signing_key: bytes | None = None
+    duration_s: float | None = None
+
+
+class Simulation:
+    """Builds the world from a profile and runs it; ``stop()`` ends ``run()`` after the tick."""
+
+    def __init__(self, cfg: SitlConfig, opts: RunOptions) -> None:
+        if opts.scenario not in cfg.scenarios:
+            raise KeyError(
+                f"no scenario '{opts.scenario}' in the profile (have: {', '.join(cfg.scenarios)})"
+            )
+        self.cfg = cfg
+        self.opts = opts
+        scenario = cfg.scenarios[opts.scenario]
+        self.t = 0.0
+        self.dt = 1.0 / cfg.vehicle.physics_rate_hz
+        self._control_every = max(
+            1, round(cfg.vehicle.physics_rate_hz / cfg.autopilot.control_rate_hz)
+        )
+        self._pending_text: list[tuple[int, str]] = []
+        self.endpoint: MavlinkEndpoint | None = None
+
+        self.vehicle = Quadrotor(
+            cfg.vehicle, scenario.position_m, scenario.yaw_rad, scenario.airborne
+        )
+        self.sensors = Sensors(cfg.sensor_noise)
+        self.disturbance = make_disturbance(scenario.disturbance or cfg.disturbance)
+        self.params = ParamServer(DEFAULT_PARAMS, validate_param, cfg.params)
+        self.autopilot = Autopilot(cfg.autopilot, cfg.vehicle, self.params.values, self._emit)
+        if scenario.airborne:
+            self.autopilot.start_airborne(0.0, scenario.position_m, scenario.yaw_rad)
+        self.estimate = self.sensors.measure(self.vehicle)
+        self.home = HomePosition(
+            cfg.mavlink.home_lat_deg, cfg.mavlink.home_lon_deg, cfg.mavlink.home_alt_m
+        )
+        self.motor_cmd = (0.0, 0.0, 0.0, 0.0)
+        self.wind = (0.0, 0.0, 0.0)
+
+        cam_cfg = cfg.camera
+        self._target_points = np.array(cfg.target.points_m, dtype=float)
+        _, _, _, self._img_w, self._img_h = intrinsics(cam_cfg)
+        self.renderer: CameraRenderer | None = None
+        self.streamer: FrameStreamer | None = None
+        self.mpegts: MpegTsStreamer | None = None
+        self.frame_number = -1
+        self._frame_period = 1.0 / cam_cfg.frame_rate_hz
+        self._next_frame = 0.0
+        advert = None
+        try:
+            if opts.camera:
+                self.renderer = CameraRenderer(cam_cfg, cfg.target)
+                self.streamer = FrameStreamer(cam_cfg, opts.instance)
+                self.mpegts = MpegTsStreamer.from_config(cam_cfg, opts.instance)
+                facts = camera_facts(cam_cfg, opts.instance)
+                advert = CameraAdvert(
+                    vendor=facts.vendor, model=facts.model, focal_length_mm=facts.focal_length_mm,
+                    sensor_size_mm=facts.sensor_size_mm, resolution=facts.resolution,
+                    frame_rate_hz=facts.frame_rate_hz, uri=facts.uris[0] if facts.uris else "",
+                    hfov_deg=round(facts.streams[0].hfov_deg),
+                )  # fmt: skip
+            self.endpoint = MavlinkEndpoint(
+                cfg.mavlink, opts.instance, self, self.params, advert, opts.signing_key
+            )
+            self.truth = TruthLog(opts.truth_log, opts.truth_rate_hz) if opts.truth_log else None
+        except Exception:
+            self.close()
+            raise
+        for severity, text in self._pending_text:
+            self.endpoint.statustext(severity, text)
+        self._pending_text.clear()
+        self._stop = False
+        self.ticks = 0
+        self.wall_elapsed = 0.0
+
+    def _emit(self, severity: int, text: str) -> None:
+        if self.endpoint is None:
+            self._pending_text.append((severity, text))
+        else:
+            self.endpoint.statustext(severity, text)
+
+    def stop(self) -> None:
+        self._stop = True
+
+    def step(self) -> None:
+        """Advance one physics step (1 / physics_rate_hz s)."""
+        self.ticks += 1
+        t = self.t + self.dt
+        if self.ticks % self._control_every == 0:
+            self.motor_cmd = self.autopilot.update(self.t, self.estimate)
+        self.wind = self.disturbance.accel_ned(self.t)
+        self.vehicle.step(self.dt, self.motor_cmd, self.wind)
+        self.t = t
+        self.estimate = self.sensors.measure(self.vehicle)
+        assert self.endpoint is not None
+        self.endpoint.publish(t)
+        if self.renderer is not None and t + 1e-9 >= self._next_frame:
+            self._capture(t)
+        if self.streamer is not None:
+            self.streamer.poll(t)
+        if self.truth is not None and self.truth.due(t):
+            self._log_truth(t)
+
+    def _capture(self, t: float) -> None:
+        assert self.renderer is not None and self.streamer is not None
+        self._next_frame += self._frame_period
+        frame = self.renderer.render(t, self.vehicle.position_ned, self.vehicle.quaternion)
+        self.frame_number += 1
+        self.streamer.submit(t, frame)
+        if self.mpegts is not None:
+            self.mpegts.write(frame.image)
+
+    def target_hidden(self, t: float) -> bool:
+        """Whether the camera sees no target now (the profile's window or a runtime hide)."""
+        if self.renderer is not None:
+            return self.renderer.is_hidden(t)
+        tc = self.cfg.target
+        return (
+            tc.hidden_from_s is not None
+            and tc.hidden_from_s <= t < tc.hidden_from_s + tc.hidden_for_s
+        )
+
+    def _log_truth(self, t: float) -> None:
+        assert self.truth is not None
+        v = self.vehicle
+        px, depth = project_points(
+            self._target_points, v.position_ned, v.quaternion, self.cfg.camera
+        )
+        edge = np.minimum.reduce(
+            [
+                px[:, 0] + 0.5,
+                self._img_w - 0.5 - px[:, 0],
+                px[:, 1] + 0.5,
+                self._img_h - 0.5 - px[:, 1],
+            ]
+        )
+        edge = np.where(depth > 0, edge, -np.inf)
+        min_edge = float(edge.min())
+        if not math.isfinite(min_edge):
+            min_edge = -1e9  # a point behind the camera
+        ap = self.autopilot
+        self.truth.write(
+            t,
+            (
+                t, *v.position_ned, *v.velocity_ned, *v.quaternion, *euler_from_quat(v.quaternion),
+                *v.rates_frd, *self.wind, int(ap.armed), ap.custom_mode, ap.landed_state,
+                int(self.target_hidden(t)), int(min_edge >= 0), min_edge,
+                self.frame_number,
+            ),
+        )  # fmt: skip
+
+    def run(self) -> None:
+        """Tick until ``stop()`` or the duration; pace to ``speed`` x real time."""
+        assert self.endpoint is not None
+        speed = self.opts.speed
+        paced = math.isfinite(speed) and speed > 0
+        fds = [link.fileno() for link in self.endpoint.links]
+        start = wall0 = time.perf_counter()
+        sim0 = self.t
+        lag_warned = False
+        end = self.opts.duration_s
+        while not self._stop and (end is None or self.t < end - 1e-9):
+            self.step()
+            if paced:
+                target = wall0 + (self.t - sim0) / speed
+                now = time.perf_counter()
+                if now - target > MAX_LAG_S:
+                    if not lag_warned:
+                        log.warning(
+                            "cannot keep %.0fx real time; running as fast as possible", speed
+                        )
+                        lag_warned = True
+                    wall0, sim0 = now, self.t
+                while (remaining := target - time.perf_counter()) > 0:
+                    ready, _, _ = select.select(fds, [], [], remaining)
+                    if not ready:
+                        break
+                    self.endpoint.poll(self.t)
+            self.endpoint.poll(self.t)
+        self.wall_elapsed = time.perf_counter() - start
+
+    def close(self) -> None:
+        for part in (self.streamer, self.mpegts, self.endpoint, getattr(self, "truth", None)):
+            if part is not None:
+                part.close()

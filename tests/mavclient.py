@@ -1,0 +1,130 @@
+"""A small synchronous pymavlink client for tests: every wait has a timeout and says what it
+waited for when it fails."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from typing import Any
+
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink
+
+PX4_OFFBOARD = (6, 0)
+PX4_POSCTL = (3, 0)
+PX4_AUTO_LOITER = (4, 3)
+PX4_AUTO_TAKEOFF = (4, 2)
+PX4_AUTO_LAND = (4, 6)
+
+
+def px4_mode(custom_mode: int) -> tuple[int, int]:
+    return (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+
+
+class MavClient:
+    """Listens on ``udpin:127.0.0.1:PORT`` (where the SITL's API link sends)."""
+
+    def __init__(self, port: int, system_id: int, source_system: int = 245, **kw: Any) -> None:
+        self.conn = mavutil.mavlink_connection(
+            f"udpin:127.0.0.1:{port}",
+            source_system=source_system,
+            source_component=190,
+            dialect="common",
+            **kw,
+        )
+        self.target_system = system_id
+        self.last_heartbeat: Any = None
+        self.statustexts: list[str] = []
+
+    def close(self) -> None:
+        self.conn.close()
+
+    def recv(
+        self,
+        types: str | list[str],
+        timeout: float = 5.0,
+        cond: Callable[[Any], bool] | None = None,
+    ) -> Any:
+        """The next message of ``types`` from the vehicle satisfying ``cond``; raise on timeout."""
+        wanted = [types] if isinstance(types, str) else list(types)
+        deadline = time.monotonic() + timeout
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise TimeoutError(f"no {wanted} within {timeout} s")
+            msg = self.conn.recv_match(blocking=True, timeout=min(left, 0.2))
+            if msg is None:
+                continue
+            kind = msg.get_type()
+            if msg.get_srcSystem() != self.target_system:
+                continue
+            if kind == "HEARTBEAT" and msg.get_srcComponent() == 1:
+                self.last_heartbeat = msg
+            elif kind == "STATUSTEXT":
+                self.statustexts.append(msg.text)
+            if kind in wanted and (cond is None or cond(msg)):
+                return msg
+
+    def wait_heartbeat(self, timeout: float = 10.0) -> Any:
+        msg = self.recv("HEARTBEAT", timeout, cond=lambda m: m.get_srcComponent() == 1)
+        # Replies go to where the SITL sends, so nothing more is needed to "connect".
+        return msg
+
+    def wait_mode(self, mode: tuple[int, int], timeout: float = 10.0) -> Any:
+        return self.recv(
+            "HEARTBEAT",
+            timeout,
+            cond=lambda m: m.get_srcComponent() == 1 and px4_mode(m.custom_mode) == mode,
+        )
+
+    def command(
+        self, command: int, *params: float, component: int = 1, timeout: float = 3.0
+    ) -> int:
+        """COMMAND_LONG; returns the MAV_RESULT of its COMMAND_ACK."""
+        p = list(params) + [0.0] * (7 - len(params))
+        self.conn.mav.command_long_send(self.target_system, component, command, 0, *p)
+        ack = self.recv("COMMAND_ACK", timeout, cond=lambda m: m.command == command)
+        return int(ack.result)
+
+    def arm(self, arm: bool = True, force: bool = False) -> int:
+        return self.command(
+            mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0 if arm else 0.0, 21196.0 if force else 0.0
+        )
+
+    def set_mode(self, mode: tuple[int, int]) -> int:
+        return self.command(mavlink.MAV_CMD_DO_SET_MODE, 1.0, float(mode[0]), float(mode[1]))
+
+    def takeoff(self, altitude_amsl: float = math.nan) -> int:
+        return self.command(
+            mavlink.MAV_CMD_NAV_TAKEOFF, math.nan, 0, 0, math.nan, math.nan, math.nan, altitude_amsl
+        )
+
+    def send_velocity(self, vn: float, ve: float, vd: float, yaw_rate: float = 0.0) -> None:
+        mask = 0b0000_0101_1100_0111  # velocity and yaw rate only (1479)
+        self.conn.mav.set_position_target_local_ned_send(
+            0,
+            self.target_system,
+            1,
+            mavlink.MAV_FRAME_LOCAL_NED,
+            mask,
+            0,
+            0,
+            0,
+            vn,
+            ve,
+            vd,
+            0,
+            0,
+            0,
+            0,
+            yaw_rate,
+        )
+
+    def send_attitude(
+        self, q: tuple[float, float, float, float], thrust: float, yaw_rate: float = 0.0
+    ) -> None:
+        mask = 0b0000_0011  # ignore roll and pitch rate: attitude + yaw rate + thrust
+        self.conn.mav.set_attitude_target_send(
+            0, self.target_system, 1, mask, list(q), 0.0, 0.0, yaw_rate, thrust
+        )

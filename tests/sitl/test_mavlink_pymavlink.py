@@ -1,0 +1,234 @@
+"""The SITL over real UDP with a plain pymavlink client, as a script on a companion would."""
+
+from __future__ import annotations
+
+import math
+import random
+import socket
+import time
+
+import pytest
+from mavclient import (
+    PX4_AUTO_LOITER,
+    PX4_OFFBOARD,
+    MavClient,
+    px4_mode,
+)
+from pymavlink.dialects.v20 import common as mavlink
+from sitl_process import running_sitl
+
+pytestmark = pytest.mark.integration
+
+ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
+
+
+@pytest.fixture(scope="module")
+def hover():
+    """One SITL hovering at the paper's start pose (no disturbance), shared by read-only tests."""
+    with running_sitl(
+        "--no-camera", "--set", "scenarios.paper.disturbance.type=none", scenario="paper", speed=5.0
+    ) as sitl:
+        client = MavClient(sitl.api_port, sitl.system_id)
+        client.wait_heartbeat()
+        yield sitl, client
+        client.close()
+
+
+def _sim_rates(client: MavClient, sim_seconds: float) -> dict[str, float]:
+    """Message rates per simulated second, measured on the vehicle's own time stamps."""
+    counts: dict[str, int] = {}
+    first = client.recv("ATTITUDE").time_boot_ms
+    t_last = first
+    while (t_last - first) / 1000.0 < sim_seconds:
+        msg = client.recv(
+            [
+                "ATTITUDE",
+                "ATTITUDE_QUATERNION",
+                "LOCAL_POSITION_NED",
+                "ODOMETRY",
+                "HIGHRES_IMU",
+                "SYS_STATUS",
+                "EXTENDED_SYS_STATE",
+                "HEARTBEAT",
+            ]
+        )
+        kind = msg.get_type()
+        if kind == "HEARTBEAT" and msg.get_srcComponent() != 1:
+            continue
+        counts[kind] = counts.get(kind, 0) + 1
+        if kind == "ATTITUDE":
+            t_last = msg.time_boot_ms
+    span = (t_last - first) / 1000.0
+    return {k: v / span for k, v in counts.items()}
+
+
+def test_heartbeat_identifies_a_px4_quadrotor(hover):
+    _, client = hover
+    hb = client.wait_heartbeat()
+    assert hb.type == mavlink.MAV_TYPE_QUADROTOR
+    assert hb.autopilot == mavlink.MAV_AUTOPILOT_PX4
+    assert hb.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    assert hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED  # the paper scenario is flying
+    assert px4_mode(hb.custom_mode) == PX4_AUTO_LOITER
+    assert hb.custom_mode == 50593792  # AUTO.LOITER as real PX4 reports it
+
+
+def test_streams_at_px4_like_rates(hover):
+    _, client = hover
+    rates = _sim_rates(client, 4.0)
+    expected = {
+        "ATTITUDE": 50,
+        "ATTITUDE_QUATERNION": 50,
+        "HIGHRES_IMU": 50,
+        "LOCAL_POSITION_NED": 30,
+        "ODOMETRY": 30,
+        "SYS_STATUS": 5,
+        "EXTENDED_SYS_STATE": 5,
+        "HEARTBEAT": 1,
+    }
+    for name, hz in expected.items():
+        assert rates.get(name, 0.0) == pytest.approx(hz, rel=0.3), (name, rates)
+
+
+def test_set_message_interval_changes_a_rate(hover):
+    _, client = hover
+    lpn = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+    assert client.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, lpn, 1e6 / 10) == ACCEPTED
+    try:
+        assert _sim_rates(client, 4.0)["LOCAL_POSITION_NED"] == pytest.approx(10, rel=0.3)
+        assert client.command(mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, lpn) == ACCEPTED
+        assert client.recv("MESSAGE_INTERVAL").interval_us == 100_000
+    finally:
+        client.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, lpn, 0)  # back to the default
+
+
+def test_request_message_and_unsupported_command(hover):
+    _, client = hover
+    assert (
+        client.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+        == ACCEPTED
+    )
+    version = client.recv("AUTOPILOT_VERSION")
+    assert version.capabilities & mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    assert client.command(mavlink.MAV_CMD_DO_SET_SERVO, 1, 1500) == mavlink.MAV_RESULT_UNSUPPORTED
+
+
+def test_time_fields_are_simulation_time(hover):
+    _, client = hover
+    a = client.recv("ATTITUDE")
+    wall0 = time.monotonic()
+    b = client.recv("ATTITUDE", cond=lambda m: m.time_boot_ms >= a.time_boot_ms + 2000)
+    wall = time.monotonic() - wall0
+    assert (b.time_boot_ms - a.time_boot_ms) / 1000.0 / wall == pytest.approx(5.0, rel=0.35)
+    client.conn.mav.timesync_send(0, 123456789)
+    reply = client.recv("TIMESYNC", cond=lambda m: m.ts1 == 123456789)
+    assert abs(reply.tc1 / 1e9 - b.time_boot_ms / 1000.0) < 5.0
+
+
+def test_params_read_and_write(hover):
+    _, client = hover
+    client.conn.mav.param_request_list_send(client.target_system, 1)
+    names = set()
+    first = client.recv("PARAM_VALUE")
+    names.add(first.param_id)
+    while len(names) < first.param_count:
+        names.add(client.recv("PARAM_VALUE").param_id)
+    for needed in (
+        "COM_OF_LOSS_T",
+        "COM_OBL_RC_ACT",
+        "MIS_TAKEOFF_ALT",
+        "MPC_XY_VEL_MAX",
+        "MPC_Z_VEL_MAX_UP",
+        "MPC_Z_VEL_MAX_DN",
+    ):
+        assert needed in names
+    client.conn.mav.param_set_send(
+        client.target_system, 1, b"MIS_TAKEOFF_ALT", 4.0, mavlink.MAV_PARAM_TYPE_REAL32
+    )
+    assert (
+        client.recv("PARAM_VALUE", cond=lambda m: m.param_id == "MIS_TAKEOFF_ALT").param_value
+        == 4.0
+    )
+    # An int32 param travels byte-wise, as PX4 sends it; a value PX4 does not know is refused.
+    wire = lambda v: __import__("struct").unpack("<f", __import__("struct").pack("<i", v))[0]  # noqa: E731
+    client.conn.mav.param_set_send(
+        client.target_system, 1, b"COM_OBL_RC_ACT", wire(99), mavlink.MAV_PARAM_TYPE_INT32
+    )
+    reply = client.recv("PARAM_VALUE", cond=lambda m: m.param_id == "COM_OBL_RC_ACT")
+    assert reply.param_value == wire(5)
+
+
+def test_commands_for_another_system_are_ignored(hover):
+    sitl, client = hover
+    client.conn.mav.command_long_send(
+        sitl.system_id + 1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 21196, 0, 0, 0, 0, 0
+    )
+    with pytest.raises(TimeoutError):
+        client.recv("COMMAND_ACK", timeout=1.0)
+    assert client.wait_heartbeat().base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+
+
+def test_arming_refused_in_the_air(hover):
+    _, client = hover
+    assert client.arm(True) != ACCEPTED or client.wait_heartbeat().base_mode & 128
+    assert client.arm(False) != ACCEPTED  # disarm in the air needs force
+    assert client.wait_heartbeat().base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+
+
+def test_garbage_flood_does_not_stop_the_vehicle(hover):
+    sitl, client = hover
+    rng = random.Random(3)
+    z0 = client.recv("LOCAL_POSITION_NED").z
+    good = client.conn.mav.heartbeat_encode(6, 8, 0, 0, 0).pack(client.conn.mav)
+    attack = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    target = ("127.0.0.1", 14580 + sitl.instance)
+    for i in range(3000):
+        kind = i % 4
+        if kind == 0:
+            data = rng.randbytes(rng.randint(1, 300))
+        elif kind == 1:
+            data = good[: rng.randint(1, len(good) - 1)]  # truncated
+        elif kind == 2:
+            data = bytearray(good)
+            data[-1] ^= 0xFF  # bad CRC
+            data = bytes(data)
+        else:
+            data = b"\xfd" + rng.randbytes(40)  # plausible start, nonsense after
+        attack.sendto(data, target)
+    attack.close()
+    hb = client.wait_heartbeat()
+    assert hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+    z1 = client.recv("LOCAL_POSITION_NED").z
+    assert abs(z1 - z0) < 0.2
+    assert px4_mode(hb.custom_mode) == PX4_AUTO_LOITER
+
+
+def test_offboard_refused_without_setpoints_then_loss_failsafe(hover):
+    _, client = hover
+    assert client.set_mode(PX4_OFFBOARD) == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+    # Stream a velocity setpoint at 20 Hz (sim), enter OFFBOARD, then stop streaming.
+    t_sim = client.recv("ATTITUDE").time_boot_ms / 1000.0
+    while True:
+        client.send_velocity(0.0, 0.0, 0.0)
+        msg = client.recv("ATTITUDE")
+        if msg.time_boot_ms / 1000.0 - t_sim > 1.0:
+            break
+        time.sleep(0.01)
+    assert client.set_mode(PX4_OFFBOARD) == ACCEPTED
+    client.wait_mode(PX4_OFFBOARD)
+    for _ in range(10):
+        client.send_velocity(0.0, 0.0, 0.0)
+        time.sleep(0.01)
+    last_sent = client.recv("ATTITUDE").time_boot_ms / 1000.0
+    hb = client.wait_mode(PX4_AUTO_LOITER, timeout=10)
+    t_switch = client.recv("ATTITUDE").time_boot_ms / 1000.0
+    # The heartbeat is 1 Hz, so the switch is seen up to ~1 s (sim) after it happened.
+    assert 0.9 <= t_switch - last_sent <= 2.3
+    assert hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+    assert any("ailsafe" in text for text in client.statustexts)
+
+
+def test_unknown_mode_is_denied(hover):
+    _, client = hover
+    assert client.set_mode((9, 0)) != ACCEPTED
+    assert math.isfinite(client.recv("ATTITUDE").roll)

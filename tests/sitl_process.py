@@ -1,0 +1,142 @@
+"""Start the real SITL as a separate process on free ports, for the integration tests.
+
+Nothing here simulates anything: it runs ``python -m sitl`` exactly as a user would and waits
+for its ``ready`` line, so the tests talk to it over real UDP sockets on loopback.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import random
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+PROFILE = ROOT / "config" / "sitl.yaml"
+BASE_PORTS = (14580, 14540, 18570, 5600, 5700)
+
+
+def _port_free(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.bind(("0.0.0.0", port))
+        except OSError:
+            return False
+    return True
+
+
+def free_instance(rng: random.Random | None = None) -> int:
+    """An --instance number whose UDP ports are all free right now."""
+    rng = rng or random.Random()
+    for _ in range(200):
+        n = rng.randint(20, 190)
+        if all(_port_free(base + n) for base in BASE_PORTS):
+            return n
+    raise RuntimeError("no free SITL instance ports")
+
+
+@dataclass
+class SitlProcess:
+    proc: subprocess.Popen[str]
+    instance: int
+    ready: dict
+    lines: list[str] = field(default_factory=list)
+
+    @property
+    def system_id(self) -> int:
+        return int(self.ready["system_id"])
+
+    @property
+    def api_port(self) -> int:
+        """The local port a client listens on (the SITL sends its API link there)."""
+        return 14540 + self.instance
+
+    @property
+    def frame_port(self) -> int:
+        return 5600 + self.instance
+
+    def stop(self, timeout: float = 10.0) -> dict | None:
+        """SIGTERM, wait, return the ``stopped`` summary line (or None if it had to be killed)."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+                return None
+        for line in reversed(self.lines):
+            with contextlib.suppress(ValueError):
+                doc = json.loads(line)
+                if doc.get("event") == "stopped":
+                    return doc
+        return None
+
+
+def start_sitl(
+    *args: str,
+    scenario: str = "ground",
+    speed: float = 1.0,
+    instance: int | None = None,
+    timeout: float = 30.0,
+) -> SitlProcess:
+    """Run ``python -m sitl --profile config/sitl.yaml ...`` and wait for its ready line."""
+    n = free_instance() if instance is None else instance
+    cmd = [
+        sys.executable,
+        "-m",
+        "sitl",
+        "--profile",
+        str(PROFILE),
+        "--scenario",
+        scenario,
+        "--speed",
+        str(speed),
+        "--instance",
+        str(n),
+        *args,
+    ]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen(
+        cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env
+    )
+    lines: list[str] = []
+    got_ready = threading.Event()
+    ready: dict = {}
+
+    def pump() -> None:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            lines.append(line.rstrip("\n"))
+            if not got_ready.is_set() and line.startswith("{"):
+                with contextlib.suppress(ValueError):
+                    doc = json.loads(line)
+                    if doc.get("event") == "ready":
+                        ready.update(doc)
+                        got_ready.set()
+
+    threading.Thread(target=pump, daemon=True).start()
+    deadline = time.monotonic() + timeout
+    while not got_ready.wait(0.05):
+        if proc.poll() is not None or time.monotonic() > deadline:
+            proc.kill()
+            raise RuntimeError("SITL did not start:\n" + "\n".join(lines[-30:]))
+    return SitlProcess(proc, n, ready, lines)
+
+
+@contextlib.contextmanager
+def running_sitl(*args: str, **kwargs: object) -> Iterator[SitlProcess]:
+    sitl = start_sitl(*args, **kwargs)  # type: ignore[arg-type]
+    try:
+        yield sitl
+    finally:
+        sitl.stop()
