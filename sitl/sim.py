@@ -19,6 +19,7 @@ import numpy as np
 
 from sitl.autopilot.autopilot import Autopilot
 from sitl.autopilot.params import DEFAULT_PARAMS, validate_param
+from sitl.autopilot.quat import euler_of
 from sitl.camera.info import camera_facts
 from sitl.camera.pinhole import intrinsics, project_points
 from sitl.camera.render import CameraRenderer
@@ -26,7 +27,7 @@ from sitl.camera.stream import FrameStreamer, MpegTsStreamer
 from sitl.config import SitlConfig
 from sitl.mavlink.endpoint import CameraAdvert, MavlinkEndpoint
 from sitl.mavlink.params import ParamServer
-from sitl.mavlink.telemetry import HomePosition, euler_from_quat
+from sitl.mavlink.telemetry import HomePosition
 from sitl.truthlog import TruthLog
 from sitl.vehicle.disturbance import make_disturbance
 from sitl.vehicle.quadrotor import Quadrotor
@@ -64,9 +65,6 @@ class Simulation:
         scenario = cfg.scenarios[opts.scenario]
         self.t = 0.0
         self.dt = 1.0 / cfg.vehicle.physics_rate_hz
-        self._control_every = max(
-            1, round(cfg.vehicle.physics_rate_hz / cfg.autopilot.control_rate_hz)
-        )
         self._pending_text: list[tuple[int, str]] = []
         self.endpoint: MavlinkEndpoint | None = None
 
@@ -135,8 +133,8 @@ class Simulation:
         """Advance one physics step (1 / physics_rate_hz s)."""
         self.ticks += 1
         t = self.t + self.dt
-        if self.ticks % self._control_every == 0:
-            self.motor_cmd = self.autopilot.update(self.t, self.estimate)
+        # The autopilot keeps its own loop rates (control_rate_hz etc.); it is cheap between them.
+        self.motor_cmd = self.autopilot.update(self.t, self.estimate)
         self.wind = self.disturbance.accel_ned(self.t)
         self.vehicle.step(self.dt, self.motor_cmd, self.wind)
         self.t = t
@@ -191,7 +189,7 @@ class Simulation:
         self.truth.write(
             t,
             (
-                t, *v.position_ned, *v.velocity_ned, *v.quaternion, *euler_from_quat(v.quaternion),
+                t, *v.position_ned, *v.velocity_ned, *v.quaternion, *euler_of(v.quaternion),
                 *v.rates_frd, *self.wind, int(ap.armed), ap.custom_mode, ap.landed_state,
                 int(self.target_hidden(t)), int(min_edge >= 0), min_edge,
                 self.frame_number,

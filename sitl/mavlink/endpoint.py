@@ -41,6 +41,11 @@ CAPABILITIES = (
 )
 FLIGHT_SW_VERSION = (1 << 24) | (16 << 16) | (0 << 8) | 255  # "1.16.0 release", like PX4's encoding
 STATUSTEXT_LEN = 50
+# SITL-only test hooks (documented in the README), so tests and the campaign can inject faults
+# over MAVLink like a GCS would send any command: hide the target from the camera; cut the
+# API link for a while.
+CMD_SITL_HIDE_TARGET = mavlink.MAV_CMD_USER_1  # to component 100: param1 1 hide, 0 show
+CMD_SITL_CUT_API_LINK = mavlink.MAV_CMD_USER_2  # to component 1: param1 seconds (sim time)
 
 
 @dataclass(frozen=True)
@@ -106,6 +111,7 @@ class MavlinkEndpoint:
                 link.enable_signing(signing_key, link_id)
         self.commands = AutopilotCommands(world.autopilot, cfg.home_alt_m, self)
         self.dropped: Counter[str] = Counter()
+        self._api_cut_until = -1.0
         self._after_ack: list[tuple[Any, Any]] = []
         self._heartbeat_due = 0.0
 
@@ -121,7 +127,14 @@ class MavlinkEndpoint:
             for seq, chunk in enumerate(chunks):
                 mav.send(mav.statustext_encode(severity, chunk, msg_id, seq))
 
+    def _update_cut(self, t: float) -> None:
+        muted = t < self._api_cut_until
+        if muted != self.links[0].muted:
+            log.info("API link %s", "cut" if muted else "restored")
+            self.links[0].muted = muted
+
     def publish(self, t: float) -> None:
+        self._update_cut(t)
         world = self.world
         for link, streams in self._streams.items():
             names = streams.due(t)
@@ -178,6 +191,7 @@ class MavlinkEndpoint:
 
     # --------------------------------------------------------------------- incoming
     def poll(self, t: float) -> None:
+        self._update_cut(t)
         for link in self.links:
             for msg in link.poll():
                 try:
@@ -232,7 +246,14 @@ class MavlinkEndpoint:
             return
         cmd = Command.from_message(msg)
         if msg.target_component in (0, AUTOPILOT_COMPONENT):
-            result = self.commands.execute(t, cmd, link)
+            if cmd.command == CMD_SITL_CUT_API_LINK:
+                self._api_cut_until = t + max(0.0, cmd.params[0])
+                self.statustext(
+                    mavlink.MAV_SEVERITY_NOTICE, f"SITL: API link cut for {cmd.params[0]:g} s"
+                )
+                result = ACCEPTED
+            else:
+                result = self.commands.execute(t, cmd, link)
             component = AUTOPILOT_COMPONENT
         elif msg.target_component == CAMERA_COMPONENT and self.camera is not None:
             result = self._camera_command(link, cmd)
@@ -251,6 +272,12 @@ class MavlinkEndpoint:
             sender.send(reply)
 
     def _camera_command(self, link: UdpLink, cmd: Command) -> int:
+        if cmd.command == CMD_SITL_HIDE_TARGET:
+            renderer = getattr(self.world, "renderer", None)
+            if renderer is None:
+                return mavlink.MAV_RESULT_DENIED
+            renderer.set_hidden(cmd.params[0] == 1.0)
+            return ACCEPTED
         wanted = None
         if cmd.command == mavlink.MAV_CMD_REQUEST_MESSAGE:
             wanted = _as_int(cmd.params[0])

@@ -14,6 +14,8 @@ from typing import Any, Protocol
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from sitl.autopilot.quat import euler_of
+
 EARTH_RADIUS_M = 6_378_137.0
 NAN = float("nan")
 UNIX_EPOCH_AT_BOOT_US = 1_767_225_600_000_000  # 2026-01-01T00:00:00Z: SYSTEM_TIME's wall clock
@@ -51,15 +53,6 @@ class HomePosition:
     lat_deg: float
     lon_deg: float
     alt_m: float  # AMSL of z = 0
-
-
-def euler_from_quat(q: tuple[float, float, float, float]) -> tuple[float, float, float]:
-    """ZYX Euler (roll, pitch, yaw) in rad of the body FRD -> NED quaternion (w, x, y, z)."""
-    w, x, y, z = q
-    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
-    pitch = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
-    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-    return roll, pitch, yaw
 
 
 def rotate_to_body(
@@ -128,7 +121,7 @@ def base_mode(main_mode: int, armed: bool) -> int:
 
 def build_attitude(mav: mavlink.MAVLink, w: WorldView) -> mavlink.MAVLink_message:
     e = w.estimate
-    roll, pitch, yaw = euler_from_quat(e.q)
+    roll, pitch, yaw = euler_of(e.q)
     return mav.attitude_encode(_ms(w.t), roll, pitch, yaw, *e.rates_frd)
 
 
@@ -174,7 +167,7 @@ def build_highres_imu(mav: mavlink.MAVLink, w: WorldView) -> mavlink.MAVLink_mes
 def build_global_position_int(mav: mavlink.MAVLink, w: WorldView) -> mavlink.MAVLink_message:
     e = w.estimate
     lat, lon, alt = ned_to_geodetic(w.home, e.position_ned)
-    hdg = math.degrees(euler_from_quat(e.q)[2]) % 360.0
+    hdg = math.degrees(euler_of(e.q)[2]) % 360.0
     vn, ve, vd = e.velocity_ned
     return mav.global_position_int_encode(
         _ms(w.t), int(lat * 1e7), int(lon * 1e7), int(alt * 1000), int(-e.position_ned[2] * 1000),
@@ -231,7 +224,7 @@ def build_position_target_local_ned(mav: mavlink.MAVLink, w: WorldView) -> mavli
 
 def build_sim_state(mav: mavlink.MAVLink, w: WorldView) -> mavlink.MAVLink_message:
     v = w.vehicle
-    roll, pitch, yaw = euler_from_quat(v.quaternion)
+    roll, pitch, yaw = euler_of(v.quaternion)
     lat, lon, alt = ned_to_geodetic(w.home, v.position_ned)
     return mav.sim_state_encode(
         *v.quaternion, roll, pitch, yaw, *v.specific_force_frd, *v.rates_frd,

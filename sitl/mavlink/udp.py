@@ -73,6 +73,8 @@ class UdpLink:
         self._rx.robust_parsing = True
         self._senders: dict[int, mavlink.MAVLink] = {}
         self._signing_key: bytes | None = None
+        # A simulated link cut (a test hook): while muted, nothing is sent and input is dropped.
+        self.muted = False
 
     def fileno(self) -> int:
         return self._sock.fileno()
@@ -107,6 +109,8 @@ class UdpLink:
         mav.signing.timestamp = int((time.time() - 1420070400) * 100_000)
 
     def send_raw(self, buf: bytes) -> None:
+        if self.muted:
+            return
         now = time.monotonic()
         targets = {self.remote}
         for peer, seen in list(self._peers.items()):
@@ -136,6 +140,9 @@ class UdpLink:
                 # ECONNREFUSED surfaces here on Linux after sending to a closed port.
                 continue
             self.counters.datagrams += 1
+            if self.muted:
+                self.counters.by_reason["link cut"] = self.counters.by_reason.get("link cut", 0) + 1
+                continue
             self._peers[addr] = time.monotonic()
             rx.buf = bytearray()
             rx.buf_index = 0

@@ -1,0 +1,236 @@
+"""The SITL's profile: the ``sitl:`` section of a YAML profile, as typed dataclasses.
+
+Frames: NED for positions/velocities (m, m/s), FRD body = camera frame, angles in rad.
+The companion never reads this section; it is the world, not the companion's belief of it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import yaml
+
+from sitl.schema import ProfileError, build, check, non_negative, positive
+
+
+@dataclass(frozen=True)
+class VehicleConfig:
+    """Rigid-body quadrotor of SPEC.md eq. (1) with four rotors in X configuration."""
+
+    mass_kg: float = field(default=1.2, metadata=positive())
+    inertia_kg_m2: tuple[float, float, float] = (0.013, 0.013, 0.023)
+    arm_length_m: float = field(default=0.18, metadata=positive())
+    # Max thrust of one rotor (N): hover thrust = m g / (4 max) is the normalized hover throttle.
+    rotor_thrust_max_n: float = field(default=5.88, metadata=positive())
+    # Yaw reaction torque per newton of rotor thrust (N m / N).
+    rotor_torque_coeff_m: float = field(default=0.016, metadata=positive())
+    motor_time_constant_s: float = field(default=0.02, metadata=positive())
+    # Linear drag per axis in body FRD (N per m/s).
+    linear_drag_n_s_m: tuple[float, float, float] = (0.05, 0.05, 0.08)
+    physics_rate_hz: float = field(
+        default=250.0, metadata=check(lambda v: v >= 250, "must be >= 250")
+    )
+
+
+@dataclass(frozen=True)
+class AutopilotConfig:
+    """Gains and rates of the PX4-like embedded controller (PX4 parameter names in comments)."""
+
+    control_rate_hz: float = field(
+        default=250.0, metadata=check(lambda v: v >= 100, "must be >= 100")
+    )
+    position_rate_hz: float = field(default=50.0, metadata=positive())
+    # Tuned on the paper's vehicle (tests/sitl/test_autopilot.py): 10 deg roll step rise
+    # 0.14 s, overshoot < 5 %; PX4's defaults (6.5, 0.15) rise in 0.19 s.
+    att_p: tuple[float, float, float] = (9.0, 9.0, 2.8)  # MC_ROLL_P, MC_PITCH_P, MC_YAW_P
+    rate_p: tuple[float, float, float] = (0.25, 0.25, 0.5)  # MC_*RATE_P, normalized torque
+    rate_i: tuple[float, float, float] = (0.2, 0.2, 0.1)  # MC_*RATE_I
+    rate_d: tuple[float, float, float] = (0.003, 0.003, 0.0)  # MC_*RATE_D
+    rate_max_rad_s: tuple[float, float, float] = (3.8, 3.8, 3.5)  # MC_*RATE_MAX
+    vel_p: tuple[float, float, float] = (1.8, 1.8, 4.0)  # MPC_XY_VEL_P_ACC, MPC_Z_VEL_P_ACC
+    vel_i: tuple[float, float, float] = (0.4, 0.4, 2.0)  # MPC_XY_VEL_I_ACC, MPC_Z_VEL_I_ACC
+    vel_d: tuple[float, float, float] = (0.2, 0.2, 0.0)  # MPC_XY_VEL_D_ACC, MPC_Z_VEL_D_ACC
+    pos_p: tuple[float, float, float] = (0.95, 0.95, 1.0)  # MPC_XY_P, MPC_Z_P
+    tilt_max_rad: float = field(default=0.79, metadata=positive())  # MPC_TILTMAX_AIR
+    thrust_min: float = field(default=0.08, metadata=non_negative())  # MPC_THR_MIN
+    thrust_max: float = field(default=1.0, metadata=positive())  # MPC_THR_MAX
+    land_speed_m_s: float = field(default=0.7, metadata=positive())  # MPC_LAND_SPEED
+    takeoff_speed_m_s: float = field(default=1.5, metadata=positive())  # MPC_TKO_SPEED
+    disarm_after_land_s: float = field(default=2.0, metadata=non_negative())  # COM_DISARM_LAND
+
+
+@dataclass(frozen=True)
+class DisturbanceConfig:
+    """Acceleration (m/s^2, NED) added to the translational dynamics.
+
+    ``bounded_random`` draws vectors uniformly in the 2-norm ball of radius ``w_bar``, either
+    piecewise constant (held ``hold_s``) or Gauss-Markov (time constant ``tau_s``) and then
+    projected back into the ball; ``constant`` is a fixed wind; ``gust`` adds sinusoids.
+    """
+
+    type: Literal["none", "constant", "bounded_random", "gust"] = "none"
+    w_bar: float = field(default=0.015, metadata=non_negative())
+    process: Literal["piecewise_constant", "gauss_markov"] = "piecewise_constant"
+    hold_s: float = field(default=0.5, metadata=positive())
+    tau_s: float = field(default=1.0, metadata=positive())
+    constant_m_s2: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    gust_amplitude_m_s2: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    gust_period_s: float = field(default=4.0, metadata=positive())
+    # A gust event: the acceleration above, scaled, applied between start and start+duration.
+    gust_start_s: float | None = None
+    gust_duration_s: float = field(default=1.0, metadata=positive())
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class SensorNoiseConfig:
+    """White noise on the estimates the autopilot reports (and flies on)."""
+
+    attitude_rad: float = field(default=0.0, metadata=non_negative())
+    rate_rad_s: float = field(default=0.0, metadata=non_negative())
+    velocity_m_s: float = field(default=0.0, metadata=non_negative())
+    position_m: float = field(default=0.0, metadata=non_negative())
+    seed: int = 1
+
+
+@dataclass(frozen=True)
+class TargetConfig:
+    """Target points on the ground (NED, m; z = 0 is the ground) drawn as bright discs."""
+
+    points_m: tuple[tuple[float, float, float], ...] = (
+        (0.25, 0.2, 0.0),
+        (-0.25, 0.2, 0.0),
+        (-0.25, -0.2, 0.0),
+        (0.25, -0.2, 0.0),
+    )
+    disc_radius_m: float = field(default=0.03, metadata=positive())
+    # A time window (s of simulation time) during which the target is hidden from the camera.
+    hidden_from_s: float | None = None
+    hidden_for_s: float = field(default=0.0, metadata=non_negative())
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """Pinhole camera along body z (SPEC.md section 2), and how its frames leave the SITL.
+
+    Pixel (col, row) = (cx + u / pixel, cy + n / pixel) with u along camera x, n along y,
+    and pixel = pixel_size_m * binning. The default principal point is the image centre.
+    """
+
+    focal_length_m: float = field(default=2.8e-3, metadata=positive())
+    pixel_size_m: float = field(default=1.4e-6, metadata=positive())
+    sensor_px: tuple[int, int] = (2592, 1944)
+    binning: int = field(default=4, metadata=check(lambda v: v >= 1, "must be >= 1"))
+    principal_point_px: tuple[float, float] | None = None  # in binned pixels
+    frame_rate_hz: float = field(
+        default=10.0, metadata=check(lambda v: 0 < v <= 120, "must be in (0, 120]")
+    )
+    latency_s: float = field(default=0.0, metadata=non_negative())
+    drop_probability: float = field(
+        default=0.0, metadata=check(lambda v: 0 <= v < 1, "must be in [0, 1)")
+    )
+    noise_std: float = field(default=2.0, metadata=non_negative())  # grey levels
+    blur_sigma_px: float = field(default=0.0, metadata=non_negative())
+    ground_texture: bool = True
+    jpeg_quality: int = field(
+        default=90, metadata=check(lambda v: 1 <= v <= 100, "must be in [1, 100]")
+    )
+    colour: bool = False  # stream BGR JPEG (the grey render in 3 channels); else greyscale
+    frame_host: str = "127.0.0.1"
+    frame_port: int = field(default=5600, metadata=check(lambda v: 0 < v < 65536, "must be a port"))
+    # MPEG-TS over UDP through OpenCV's FFmpeg writer, e.g. "udp://127.0.0.1:5700"; off if null.
+    mpegts_url: str | None = None
+    seed: int = 2
+
+
+@dataclass(frozen=True)
+class MavlinkConfig:
+    """UDP links with PX4's conventions; ``--instance N`` adds N to every port and system id."""
+
+    system_id: int = field(default=1, metadata=check(lambda v: 1 <= v <= 250, "must be in 1..250"))
+    api_local_port: int = 14580
+    api_remote: str = "127.0.0.1:14540"
+    gcs_local_port: int = 18570
+    gcs_remote: str = "127.0.0.1:14550"
+    # Streams (Hz) at PX4-like rates; SET_MESSAGE_INTERVAL changes them at run time.
+    rates_hz: dict[str, float] = field(
+        default_factory=lambda: {
+            "HEARTBEAT": 1.0,
+            "ATTITUDE": 50.0,
+            "ATTITUDE_QUATERNION": 50.0,
+            "HIGHRES_IMU": 50.0,
+            "LOCAL_POSITION_NED": 30.0,
+            "ODOMETRY": 30.0,
+            "GLOBAL_POSITION_INT": 10.0,
+            "SYS_STATUS": 5.0,
+            "EXTENDED_SYS_STATE": 5.0,
+            "SYSTEM_TIME": 1.0,
+            "TIMESYNC": 1.0,
+            "HOME_POSITION": 0.5,
+            "GPS_RAW_INT": 1.0,
+            "ATTITUDE_TARGET": 10.0,
+            "POSITION_TARGET_LOCAL_NED": 10.0,
+            "SIM_STATE": 0.0,
+        }
+    )
+    # The GCS link streams less, like PX4's "normal" mode, plus the ground truth SIM_STATE.
+    gcs_rates_hz: dict[str, float] = field(
+        default_factory=lambda: {
+            "HEARTBEAT": 1.0,
+            "ATTITUDE": 10.0,
+            "LOCAL_POSITION_NED": 5.0,
+            "GLOBAL_POSITION_INT": 5.0,
+            "SYS_STATUS": 1.0,
+            "EXTENDED_SYS_STATE": 1.0,
+            "GPS_RAW_INT": 1.0,
+            "HOME_POSITION": 0.5,
+            "SIM_STATE": 10.0,
+        }
+    )
+    home_lat_deg: float = 47.397742
+    home_lon_deg: float = 8.545594
+    home_alt_m: float = 0.0  # AMSL of the ground; NAV_TAKEOFF's param7 is AMSL as in PX4
+
+
+@dataclass(frozen=True)
+class ScenarioConfig:
+    """Initial condition: NED position (m), yaw (rad), and whether the vehicle starts flying."""
+
+    position_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    yaw_rad: float = 0.0
+    airborne: bool = False
+    # When airborne: the autopilot starts armed, holding this pose in AUTO_LOITER.
+    disturbance: DisturbanceConfig | None = None
+
+
+@dataclass(frozen=True)
+class SitlConfig:
+    vehicle: VehicleConfig = field(default_factory=VehicleConfig)
+    autopilot: AutopilotConfig = field(default_factory=AutopilotConfig)
+    disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
+    sensor_noise: SensorNoiseConfig = field(default_factory=SensorNoiseConfig)
+    target: TargetConfig = field(default_factory=TargetConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    mavlink: MavlinkConfig = field(default_factory=MavlinkConfig)
+    # Initial values of the PX4 parameters the SITL implements (PARAM protocol).
+    params: dict[str, float] = field(default_factory=dict)
+    scenarios: dict[str, ScenarioConfig] = field(
+        default_factory=lambda: {"ground": ScenarioConfig()}
+    )
+
+
+def load_sitl_config(path: str | Path) -> SitlConfig:
+    """Read the ``sitl:`` section of a YAML profile; raise ProfileError naming the bad key."""
+    try:
+        text = Path(path).read_text()
+    except OSError as exc:
+        raise ProfileError("<file>", f"cannot read {path}: {exc.strerror}") from None
+    try:
+        doc = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ProfileError("<file>", f"{path} is not valid YAML: {exc}") from None
+    if not isinstance(doc, dict) or "sitl" not in doc:
+        raise ProfileError("sitl", f"missing in {path}")
+    return build(SitlConfig, doc["sitl"], "sitl")
