@@ -1,0 +1,612 @@
+"""The vehicle link on pymavlink: one parser per link, asyncio transport, tasks owned here.
+
+:class:`MavlinkLink` owns four kinds of task, all cancelled by :meth:`MavlinkLink.close`: the
+HEARTBEAT sender (1 Hz, MAV_TYPE_ONBOARD_CONTROLLER from component 191), the TIMESYNC
+requester, the setpoint streamer and, per command, the ACK waits. Periodic work is paced on
+the autopilot's clock (:class:`~companion.link.clock.AutopilotClock`): a SITL at ``--speed
+10`` receives 20 setpoints per simulated second, as hardware does per real one. Timeouts are
+local seconds. Only the configured system/component is listened to; everything else is
+counted in ``state.counters.ignored_sources`` and dropped.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import time
+from collections import defaultdict
+from collections.abc import Callable
+from typing import Any
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from companion.link.clock import AutopilotClock
+from companion.link.config import LinkConfig
+from companion.link.errors import (
+    CommandRejectedError,
+    CommandTimeoutError,
+    ConnectTimeoutError,
+    LinkClosedError,
+    LinkError,
+    ModeTimeoutError,
+    NoSetpointError,
+)
+from companion.link.gcs import named_value_float_message, statustext_messages
+from companion.link.interface import SentSetpoint, SetpointListener, VehicleLink
+from companion.link.modes import FlightMode, modes_for
+from companion.link.setpoints import Setpoint, encode_setpoint
+from companion.link.signing import enable_signing, read_signing_key
+from companion.link.state import AttitudeSink, TelemetryDecoder, VehicleState
+from companion.link.tlog import TlogWriter
+from companion.link.transport import Address, Transport, make_transport
+
+log = logging.getLogger("companion.link")
+
+ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
+IN_PROGRESS = mavlink.MAV_RESULT_IN_PROGRESS
+MAX_IN_PROGRESS_WAITS = 10  # IN_PROGRESS ACKs extend a command's wait at most this many times
+TIMESYNC_PENDING = 16
+
+
+def command_name(command: int) -> str:
+    """``MAV_CMD_COMPONENT_ARM_DISARM`` for 400, or ``MAV_CMD_<n>`` if unknown."""
+    entry = mavlink.enums["MAV_CMD"].get(command)
+    return entry.name if entry is not None else f"MAV_CMD_{command}"
+
+
+def result_name(result: int) -> str:
+    entry = mavlink.enums["MAV_RESULT"].get(result)
+    return entry.name if entry is not None else f"MAV_RESULT_{result}"
+
+
+class _Sink:
+    """File object pymavlink packs messages into; hands each one to the link's writer."""
+
+    def __init__(self, write: Callable[[bytes], None]) -> None:
+        self.write = write
+
+
+class MavlinkLink(VehicleLink):
+    """:class:`VehicleLink` on pymavlink (``common`` dialect) over UDP or a serial port."""
+
+    def __init__(
+        self,
+        cfg: LinkConfig,
+        attitude_sinks: list[AttitudeSink] | None = None,
+        transport: Transport | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self.modes = modes_for(cfg.autopilot)
+        self.clock = AutopilotClock()
+        self._state = VehicleState()
+        self._sinks: list[AttitudeSink] = list(attitude_sinks or [])
+        self._decoder = TelemetryDecoder(
+            self._state, self.clock, self.modes, self._sinks, self._mode_changed
+        )
+        self._transport = transport or make_transport(cfg.parsed_url)
+        self._tx = mavlink.MAVLink(
+            _Sink(self._write), srcSystem=cfg.source_system, srcComponent=cfg.own_component
+        )
+        self._rx = mavlink.MAVLink(
+            None, srcSystem=cfg.source_system, srcComponent=cfg.own_component
+        )
+        self._rx.robust_parsing = True
+        if cfg.signing_key_file is not None:
+            key = read_signing_key(cfg.signing_key_file)
+            enable_signing(self._tx, key, cfg.signing_link_id)
+            enable_signing(self._rx, key, cfg.signing_link_id, cfg.accept_unsigned)
+        self._tlog = TlogWriter(cfg.tlog_path) if cfg.tlog_path else None
+        self._tasks: set[asyncio.Task[Any]] = set()
+        self._stream_task: asyncio.Task[None] | None = None
+        self._setpoint: Setpoint | None = None
+        self._setpoint_listeners: list[SetpointListener] = []
+        self.setpoints_sent = 0
+        self.last_sent: SentSetpoint | None = None
+        self.stream_started_us: int | None = None
+        self._acks: dict[int, list[asyncio.Future[int]]] = defaultdict(list)
+        self._command_locks: dict[int, asyncio.Lock] = defaultdict(asyncio.Lock)
+        self._timesync_sent: dict[int, float] = {}
+        self._changed = asyncio.Event()
+        self._kick = asyncio.Event()
+        self._opened = False
+        self._closed = False
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def state(self) -> VehicleState:
+        return self._state
+
+    @property
+    def transport(self) -> Transport:
+        return self._transport
+
+    @property
+    def streaming(self) -> bool:
+        return self._stream_task is not None and not self._stream_task.done()
+
+    def autopilot_time_us(self, local_s: float | None = None) -> int | None:
+        return self.clock.estimate(time.monotonic() if local_s is None else local_s)
+
+    def healthy(self) -> bool:
+        """Fresh HEARTBEAT, attitude and velocity, and the autopilot clock's rate measured."""
+        fresh = self._state.healthy(time.monotonic(), self.cfg.telemetry_stale_s)
+        return fresh and self.clock.rate_known
+
+    def add_attitude_sink(self, sink: AttitudeSink) -> None:
+        self._sinks.append(sink)
+
+    def add_setpoint_listener(self, listener: SetpointListener) -> None:
+        self._setpoint_listeners.append(listener)
+
+    # ------------------------------------------------------------------ lifecycle
+    def _spawn(self, coro: Any, name: str) -> asyncio.Task[Any]:
+        task = asyncio.get_running_loop().create_task(coro, name=f"link.{name}")
+        self._tasks.add(task)
+        task.add_done_callback(self._task_done)
+        return task
+
+    def _task_done(self, task: asyncio.Task[Any]) -> None:
+        self._tasks.discard(task)
+        if not task.cancelled() and task.exception() is not None:
+            log.error("link task %s failed: %r", task.get_name(), task.exception())
+
+    async def open(self) -> None:
+        """Open the transport and start the HEARTBEAT and TIMESYNC tasks (no waiting)."""
+        if self._closed:
+            raise LinkClosedError("link was closed")
+        if self._opened:
+            return
+        await self._transport.open(self._received)
+        self._opened = True
+        self._spawn(self._heartbeat_loop(), "heartbeat")
+        if self.cfg.timesync_rate_hz > 0:
+            self._spawn(self._timesync_loop(), "timesync")
+
+    async def connect(self) -> None:
+        """Open, wait for the autopilot's HEARTBEAT, then request the configured streams.
+
+        A stream the autopilot refuses is logged, not fatal (telemetry health tells later).
+        """
+        await self.open()
+        try:
+            await self._wait_for(
+                lambda: self._state.last_heartbeat_local_s is not None,
+                self.cfg.connect_timeout_s,
+            )
+        except TimeoutError:
+            raise ConnectTimeoutError(
+                f"no HEARTBEAT from system {self.cfg.target_system} component"
+                f" {self.cfg.target_component} on {self.cfg.url} within"
+                f" {self.cfg.connect_timeout_s:g} s"
+            ) from None
+        for name, rate_hz in self.cfg.stream_rates_hz.items():
+            msg_id = getattr(mavlink, f"MAVLINK_MSG_ID_{name}")
+            try:
+                result = await self.set_message_interval(msg_id, rate_hz)
+            except CommandTimeoutError as exc:
+                log.warning("stream %s: %s", name, exc)
+                continue
+            if result != ACCEPTED:
+                log.warning("stream %s at %g Hz refused: %s", name, rate_hz, result_name(result))
+        log.info(
+            "connected to system %d (%s, %s)",
+            self.cfg.target_system,
+            self.modes.name,
+            self._state.mode_label,
+        )
+
+    async def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self.stop_streaming()
+        tasks = list(self._tasks)
+        for task in tasks:
+            task.cancel()
+        for futs in self._acks.values():
+            for fut in futs:
+                if not fut.done():
+                    fut.cancel()
+        if tasks:
+            await asyncio.wait(tasks, timeout=1.0)
+        self._transport.close()
+        await self._transport.wait_closed()
+        if self._tlog is not None:
+            self._tlog.close()
+
+    # ------------------------------------------------------------------ receive
+    def _received(self, data: bytes, addr: Address | None) -> None:
+        if self._closed:
+            return  # datagrams still queued while close() winds the tasks down
+        now = time.monotonic()
+        counters = self._state.counters
+        counters.datagrams += 1
+        rx = self._rx
+        if self._transport.datagram:
+            # A datagram holds whole frames: never let a corrupt one poison the next.
+            rx.buf = bytearray()
+            rx.buf_index = 0
+            rx.expected_length = mavlink.HEADER_LEN_V1 + 2
+        try:
+            msgs = rx.parse_buffer(data) or []
+        except Exception:  # pymavlink raises on some malformed input despite robust_parsing
+            counters.bad_data += 1
+            return
+        for msg in msgs:
+            if msg.get_type() == "BAD_DATA":
+                counters.bad_data += 1
+                if "signature" in str(getattr(msg, "reason", "")).lower():
+                    counters.bad_signature += 1
+                continue
+            try:
+                self._dispatch(msg, now, addr)
+            except Exception:  # one bad message must never take the receive path down
+                counters.bad_data += 1
+                log.exception("error handling %s", msg.get_type())
+
+    def _dispatch(self, msg: Any, now: float, addr: Address | None) -> None:
+        counters = self._state.counters
+        source = (msg.get_srcSystem(), msg.get_srcComponent())
+        if source != (self.cfg.target_system, self.cfg.target_component):
+            counters.ignored_sources[source] += 1
+            return
+        counters.messages += 1
+        if self._tlog is not None:
+            self._tlog.write(msg.get_msgbuf())
+        self._transport.set_peer(addr)
+        kind = msg.get_type()
+        if kind == "COMMAND_ACK":
+            self._on_ack(msg)
+        elif kind == "TIMESYNC":
+            self._on_timesync(msg, now)
+        self._decoder.handle(msg, now)
+        self._changed.set()
+
+    def _on_ack(self, msg: Any) -> None:
+        ts = getattr(msg, "target_system", 0)
+        tc = getattr(msg, "target_component", 0)
+        if ts not in (0, self.cfg.source_system) or tc not in (0, self.cfg.own_component):
+            return  # an ACK for another client's command
+        for fut in self._acks.pop(int(msg.command), []):
+            if not fut.done():
+                fut.set_result(int(msg.result))
+
+    def _on_timesync(self, msg: Any, now: float) -> None:
+        if msg.tc1 == 0:
+            # The autopilot's request: answer with our clock, as PX4's peers do.
+            self._send(self._tx.timesync_encode(time.monotonic_ns(), msg.ts1))
+            return
+        sent = self._timesync_sent.pop(int(msg.ts1), None)
+        if sent is not None:
+            self.clock.add_timesync(sent, now, int(msg.tc1) / 1000.0)
+
+    async def _wait_for(self, predicate: Callable[[], bool], timeout_s: float) -> None:
+        """Wait (on received messages) until ``predicate()``; TimeoutError after ``timeout_s``."""
+        deadline = time.monotonic() + timeout_s
+        while not predicate():
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise TimeoutError
+            self._changed.clear()
+            with contextlib.suppress(TimeoutError):
+                # Also re-check periodically: the predicate may depend on local time.
+                async with asyncio.timeout(min(left, 0.1)):
+                    await self._changed.wait()
+
+    async def wait_healthy(self, timeout_s: float) -> None:
+        try:
+            await self._wait_for(self.healthy, timeout_s)
+        except TimeoutError:
+            s = self._state
+            raise LinkError(
+                f"telemetry not healthy within {timeout_s:g} s (heartbeat"
+                f" {s.last_heartbeat_local_s is not None}, attitude"
+                f" {s.last_attitude_local_s is not None}, velocity"
+                f" {s.last_velocity_local_s is not None})"
+            ) from None
+
+    async def wait_mode(self, mode: FlightMode, timeout_s: float) -> None:
+        try:
+            await self._wait_for(lambda: self._state.mode is mode, timeout_s)
+        except TimeoutError:
+            raise ModeTimeoutError(
+                f"HEARTBEAT did not show {mode.value} within {timeout_s:g} s"
+                f" (still {self._state.mode_label})"
+            ) from None
+
+    async def sleep_autopilot(self, seconds: float) -> None:
+        """Sleep ``seconds`` of the autopilot's clock (local time if it has none yet)."""
+        start = self.autopilot_time_us()
+        if start is None:
+            await asyncio.sleep(seconds)
+            return
+        target = start + seconds * 1e6
+        while True:
+            now = self.autopilot_time_us()
+            left_s = (target - now) / 1e6 if now is not None else seconds
+            if left_s <= 0:
+                return
+            # Short steps: the clock's rate can change under a loaded SITL.
+            await asyncio.sleep(min(max(self.clock.local_delay(left_s), 0.001), 0.1))
+
+    def _mode_changed(self, change: Any) -> None:
+        log.info("mode %s", change.label)
+
+    # ------------------------------------------------------------------ send
+    def _write(self, buf: bytes) -> None:
+        if self._transport.send(buf):
+            if self._tlog is not None:
+                self._tlog.write(buf)
+        else:
+            self._state.counters.sends_without_peer += 1
+
+    def _send(self, msg: Any) -> None:
+        if not self._opened or self._closed:
+            raise LinkClosedError("link is not open")
+        self._tx.send(msg)
+
+    def _time_boot_ms(self) -> int:
+        us = self.autopilot_time_us()
+        return 0 if us is None else us // 1000
+
+    async def _paced(self, rate_hz: float, step: Callable[[], None]) -> None:
+        """Call ``step()`` at ``rate_hz`` of autopilot time, without drift, forever."""
+        period_ap = 1.0 / rate_hz
+        next_s = time.monotonic()
+        while True:
+            step()
+            next_s += self.clock.local_delay(period_ap)
+            delay = next_s - time.monotonic()
+            if delay < -period_ap:
+                next_s = time.monotonic()  # fell far behind (loop stalled): do not burst
+            await asyncio.sleep(max(delay, 0.0))
+
+    async def _heartbeat_loop(self) -> None:
+        last_flush = time.monotonic()
+
+        def beat() -> None:
+            nonlocal last_flush
+            self._send(
+                self._tx.heartbeat_encode(
+                    mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
+                    mavlink.MAV_AUTOPILOT_INVALID,
+                    0,
+                    0,
+                    mavlink.MAV_STATE_ACTIVE,
+                )
+            )
+            if self._tlog is not None and time.monotonic() - last_flush >= 1.0:
+                self._tlog.flush()
+                last_flush = time.monotonic()
+
+        await self._paced(self.cfg.heartbeat_rate_hz, beat)
+
+    async def _timesync_loop(self) -> None:
+        def request() -> None:
+            now = time.monotonic()
+            ts1 = time.monotonic_ns()
+            self._timesync_sent[ts1] = now
+            while len(self._timesync_sent) > TIMESYNC_PENDING:
+                self._timesync_sent.pop(next(iter(self._timesync_sent)))
+            self._send(self._tx.timesync_encode(0, ts1))
+
+        await self._paced(self.cfg.timesync_rate_hz, request)
+
+    # ------------------------------------------------------------------ setpoints
+    def set_setpoint(self, sp: Setpoint, immediate: bool = True) -> None:
+        """Replace the streamed setpoint; starts the stream if it is not running.
+
+        With ``immediate`` the new setpoint leaves the socket now (the stream's next periodic
+        send is then a full period later), so a fresh NMPC output never waits for the stream's
+        phase; otherwise it goes out at the next periodic send.
+        """
+        if self._closed or not self._opened:
+            raise LinkClosedError("link is not open")
+        self._setpoint = sp
+        if not self.streaming:
+            self.stream_started_us = self.autopilot_time_us()
+            self._send_setpoint()
+            self._stream_task = self._spawn(self._stream_loop(), "setpoints")
+        elif immediate:
+            self._send_setpoint()
+            self._kick.set()
+
+    def stop_streaming(self) -> None:
+        self._setpoint = None
+        if self._stream_task is not None:
+            self._stream_task.cancel()
+            self._stream_task = None
+        self.stream_started_us = None
+
+    def _send_setpoint(self) -> None:
+        sp = self._setpoint
+        if sp is None:
+            return
+        ap_us = self.autopilot_time_us()
+        msg = encode_setpoint(
+            self._tx,
+            sp,
+            0 if ap_us is None else ap_us // 1000,
+            self.cfg.target_system,
+            self.cfg.target_component,
+        )
+        self._send(msg)
+        self.setpoints_sent += 1
+        sent = SentSetpoint(sp, self.setpoints_sent, time.monotonic(), ap_us)
+        self.last_sent = sent
+        for listener in self._setpoint_listeners:
+            try:
+                listener(sent)
+            except Exception:  # a broken listener must not stop the stream
+                log.exception("setpoint listener failed")
+
+    async def _stream_loop(self) -> None:
+        """Re-send the latest setpoint every period of autopilot time.
+
+        The schedule is absolute (each due time is the last one plus a period) so loop
+        latency does not lower the rate; a kick from ``set_setpoint`` (which just sent one)
+        restarts it from now, and a stalled loop resumes without a burst.
+        """
+        period_ap = 1.0 / self.cfg.setpoint_rate_hz
+        due = time.monotonic() + self.clock.local_delay(period_ap)
+        # asyncio.timeout, not wait_for: Python 3.11's wait_for can swallow a cancellation that
+        # races a kick; the identity check ends the loop after stop_streaming all the same.
+        while self._stream_task is asyncio.current_task():
+            self._kick.clear()
+            wait = due - time.monotonic()
+            if wait > 0:
+                try:
+                    async with asyncio.timeout(wait):
+                        await self._kick.wait()
+                except TimeoutError:
+                    pass
+                else:
+                    due = time.monotonic() + self.clock.local_delay(period_ap)
+                    continue
+            self._send_setpoint()
+            period = self.clock.local_delay(period_ap)
+            now = time.monotonic()
+            due = due + period if due + period > now - period else now + period
+            await asyncio.sleep(0)  # a stalled schedule must still let others run
+
+    # ------------------------------------------------------------------ commands
+    async def command(
+        self,
+        command: int,
+        *params: float,
+        timeout: float | None = None,  # noqa: ASYNC109 (per attempt, not for the whole call)
+        retries: int | None = None,
+    ) -> int:
+        """COMMAND_LONG to the autopilot; the MAV_RESULT of its COMMAND_ACK.
+
+        Each attempt waits ``timeout`` local s (config default) for the ACK matching the
+        command id; a retry re-sends with ``confirmation`` incremented. IN_PROGRESS ACKs
+        extend the wait. Raises :class:`CommandTimeoutError` naming the command.
+        """
+        if len(params) > 7:
+            raise ValueError(f"COMMAND_LONG has 7 parameters, got {len(params)}")
+        timeout = self.cfg.command_timeout_s if timeout is None else timeout
+        retries = self.cfg.command_retries if retries is None else retries
+        p = [float(v) for v in params] + [0.0] * (7 - len(params))
+        loop = asyncio.get_running_loop()
+        async with self._command_locks[command]:  # ACKs carry no sequence: one at a time per id
+            attempts = 0
+            for confirmation in range(retries + 1):
+                attempts += 1
+                self._send(
+                    self._tx.command_long_encode(
+                        self.cfg.target_system,
+                        self.cfg.target_component,
+                        command,
+                        confirmation & 0xFF,
+                        *p,
+                    )
+                )
+                for _ in range(MAX_IN_PROGRESS_WAITS):
+                    fut: asyncio.Future[int] = loop.create_future()
+                    self._acks[command].append(fut)
+                    try:
+                        async with asyncio.timeout(timeout):
+                            result = await fut
+                    except TimeoutError:
+                        break
+                    finally:
+                        with contextlib.suppress(ValueError):
+                            self._acks[command].remove(fut)
+                    if result != IN_PROGRESS:
+                        return result
+        raise CommandTimeoutError(command, command_name(command), attempts, timeout)
+
+    async def _command_ok(self, command: int, *params: float) -> None:
+        result = await self.command(command, *params)
+        if result != ACCEPTED:
+            raise CommandRejectedError(command, command_name(command), result, result_name(result))
+
+    async def _wait_armed(self, armed: bool) -> None:
+        # The ACK comes before the next HEARTBEAT: callers want the state to agree on return.
+        try:
+            await self._wait_for(lambda: self._state.armed is armed, self.cfg.mode_timeout_s)
+        except TimeoutError:
+            raise LinkError(
+                f"{'arm' if armed else 'disarm'} accepted but HEARTBEAT still shows"
+                f" {'disarmed' if armed else 'armed'} after {self.cfg.mode_timeout_s:g} s"
+            ) from None
+
+    async def arm(self) -> None:
+        """Arm; returns once the HEARTBEAT shows armed."""
+        await self._command_ok(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+        await self._wait_armed(True)
+
+    async def disarm(self, force: bool = False) -> None:
+        """Disarm (``force``: even in the air, PX4's 21196); returns once the HEARTBEAT agrees."""
+        await self._command_ok(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0.0, 21196.0 if force else 0.0)
+        await self._wait_armed(False)
+
+    async def takeoff(self, altitude_m: float | None = None) -> None:
+        """NAV_TAKEOFF; ``altitude_m`` above home needs HOME_POSITION (param7 is AMSL)."""
+        alt_amsl = math.nan
+        if altitude_m is not None:
+            if self._state.home_amsl_m is None:
+                await self.request_message(mavlink.MAVLINK_MSG_ID_HOME_POSITION)
+                with contextlib.suppress(TimeoutError):
+                    await self._wait_for(
+                        lambda: self._state.home_amsl_m is not None, self.cfg.command_timeout_s
+                    )
+            if self._state.home_amsl_m is None:
+                raise LinkError("takeoff altitude needs HOME_POSITION, which never arrived")
+            alt_amsl = self._state.home_amsl_m + altitude_m
+        nan = math.nan
+        await self._command_ok(mavlink.MAV_CMD_NAV_TAKEOFF, nan, 0, 0, nan, nan, nan, alt_amsl)
+
+    async def land(self) -> None:
+        nan = math.nan
+        await self._command_ok(mavlink.MAV_CMD_NAV_LAND, 0, 0, 0, nan, nan, nan, nan)
+
+    async def set_mode(self, mode: FlightMode, wait: bool = True) -> None:
+        await self._command_ok(mavlink.MAV_CMD_DO_SET_MODE, *self.modes.set_mode_params(mode))
+        if wait:
+            await self.wait_mode(mode, self.cfg.mode_timeout_s)
+
+    async def hold(self) -> None:
+        await self.set_mode(FlightMode.HOLD)
+
+    async def start_offboard(self) -> None:
+        """OFFBOARD once ``offboard_prime_s`` (autopilot s) of setpoints have been streamed."""
+        if self._setpoint is None or not self.streaming:
+            raise NoSetpointError(
+                "start_offboard needs a streamed setpoint: call set_setpoint first"
+            )
+        started = self.stream_started_us
+
+        def primed() -> bool:
+            now = self.autopilot_time_us()
+            if started is None or now is None:
+                return self.setpoints_sent >= 2
+            return now - started >= self.cfg.offboard_prime_s * 1e6 and self.setpoints_sent >= 2
+
+        with contextlib.suppress(TimeoutError):
+            await self._wait_for(primed, self.cfg.offboard_prime_s * 2 + 1.0)
+        if not self.streaming:
+            raise NoSetpointError("setpoint streaming stopped before OFFBOARD was requested")
+        await self.set_mode(FlightMode.OFFBOARD)
+
+    async def request_message(self, msg_id: int) -> int:
+        """MAV_CMD_REQUEST_MESSAGE: the autopilot sends ``msg_id`` once; returns MAV_RESULT."""
+        return await self.command(mavlink.MAV_CMD_REQUEST_MESSAGE, float(msg_id))
+
+    async def set_message_interval(self, msg_id: int, rate_hz: float) -> int:
+        """MAV_CMD_SET_MESSAGE_INTERVAL at ``rate_hz`` (autopilot clock; 0 stops the stream)."""
+        interval_us = -1.0 if rate_hz <= 0 else 1e6 / rate_hz
+        return await self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id), interval_us)
+
+    # ------------------------------------------------------------------ GCS helpers
+    def send_statustext(self, severity: int, text: str) -> None:
+        """STATUSTEXT (MAV_SEVERITY, chunked beyond 50 bytes) to the autopilot and GCS."""
+        for msg in statustext_messages(self._tx, severity, text):
+            self._send(msg)
+
+    def send_named_value_float(self, name: str, value: float) -> None:
+        """NAMED_VALUE_FLOAT stamped with the autopilot's clock."""
+        self._send(named_value_float_message(self._tx, self._time_boot_ms(), name, value))

@@ -1,0 +1,156 @@
+"""Flight modes behind an autopilot-neutral name, and each autopilot's encoding of them.
+
+The link speaks :class:`FlightMode`; a personality (:class:`Px4Modes`, :class:`ArduCopterModes`)
+turns it into the HEARTBEAT ``custom_mode`` it will show and the MAV_CMD_DO_SET_MODE parameters
+that request it.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+from typing import Protocol
+
+from pymavlink.dialects.v20 import common as mavlink
+
+
+class FlightMode(enum.Enum):
+    """What the companion needs to tell apart, whatever the autopilot calls it."""
+
+    OFFBOARD = "offboard"  # follows our setpoints (PX4 OFFBOARD, ArduPilot GUIDED)
+    POSITION = "position"  # pilot position control (PX4 POSCTL)
+    TAKEOFF = "takeoff"
+    HOLD = "hold"  # hover in place (PX4 AUTO.LOITER)
+    LAND = "land"
+    RTL = "rtl"
+    MANUAL = "manual"
+    OTHER = "other"  # known to the autopilot, of no use to the companion
+    UNKNOWN = "unknown"  # no HEARTBEAT yet
+
+
+class AutopilotModes(Protocol):
+    """An autopilot's mode encoding."""
+
+    name: str
+
+    def decode(self, custom_mode: int) -> FlightMode:
+        """The mode a HEARTBEAT's ``custom_mode`` means."""
+        ...
+
+    def label(self, custom_mode: int) -> str:
+        """The autopilot's own name for ``custom_mode`` (for logs)."""
+        ...
+
+    def set_mode_params(self, mode: FlightMode) -> tuple[float, float, float]:
+        """param1..3 of MAV_CMD_DO_SET_MODE requesting ``mode``; KeyError if it has none."""
+        ...
+
+
+PX4_MAIN_NAMES = {
+    1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD",
+    7: "STABILIZED", 8: "RATTITUDE",
+}  # fmt: skip
+PX4_AUTO_SUB_NAMES = {
+    1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL", 6: "LAND",
+    8: "FOLLOW_TARGET", 9: "PRECLAND",
+}  # fmt: skip
+
+
+def px4_custom_mode(main: int, sub: int) -> int:
+    """PX4's HEARTBEAT custom_mode: main << 16 | sub << 24."""
+    return (main & 0xFF) << 16 | (sub & 0xFF) << 24
+
+
+def px4_main_sub(custom_mode: int) -> tuple[int, int]:
+    """(main, sub) of a PX4 custom_mode."""
+    return (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+
+
+@dataclass(frozen=True)
+class Px4Modes:
+    """PX4: FlightMode <-> (main, sub) of ``custom_mode``."""
+
+    name: str = "px4"
+    modes: dict[FlightMode, tuple[int, int]] = field(
+        default_factory=lambda: {
+            FlightMode.OFFBOARD: (6, 0),
+            FlightMode.POSITION: (3, 0),
+            FlightMode.TAKEOFF: (4, 2),
+            FlightMode.HOLD: (4, 3),
+            FlightMode.LAND: (4, 6),
+            FlightMode.RTL: (4, 5),
+            FlightMode.MANUAL: (1, 0),
+        }
+    )
+
+    def decode(self, custom_mode: int) -> FlightMode:
+        main, sub = px4_main_sub(custom_mode)
+        for mode, (m, s) in self.modes.items():
+            # Only AUTO distinguishes its sub modes; POSCTL's sub (orbit, ...) is still POSCTL.
+            if m == main and (s == sub or m != 4):
+                return mode
+        return FlightMode.OTHER
+
+    def label(self, custom_mode: int) -> str:
+        main, sub = px4_main_sub(custom_mode)
+        name = PX4_MAIN_NAMES.get(main, f"MAIN{main}")
+        if main == 4:
+            return f"{name}.{PX4_AUTO_SUB_NAMES.get(sub, f'SUB{sub}')}"
+        return name
+
+    def set_mode_params(self, mode: FlightMode) -> tuple[float, float, float]:
+        main, sub = self.modes[mode]
+        return float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(main), float(sub)
+
+    def custom_mode(self, mode: FlightMode) -> int:
+        return px4_custom_mode(*self.modes[mode])
+
+
+@dataclass(frozen=True)
+class ArduCopterModes:
+    """ArduCopter: FlightMode <-> ``custom_mode`` number (GUIDED takes our setpoints).
+
+    Only the mode encoding: arming, takeoff in GUIDED and GUIDED_NOGPS attitude control are
+    the ArduPilot personality's job, not yet written.
+    """
+
+    name: str = "arducopter"
+    modes: dict[FlightMode, int] = field(
+        default_factory=lambda: {
+            FlightMode.OFFBOARD: 4,  # GUIDED
+            FlightMode.POSITION: 16,  # POSHOLD
+            FlightMode.HOLD: 5,  # LOITER
+            FlightMode.LAND: 9,
+            FlightMode.RTL: 6,
+            FlightMode.MANUAL: 0,  # STABILIZE
+        }
+    )
+    names: dict[int, str] = field(
+        default_factory=lambda: {
+            0: "STABILIZE", 2: "ALT_HOLD", 3: "AUTO", 4: "GUIDED", 5: "LOITER", 6: "RTL",
+            9: "LAND", 16: "POSHOLD", 20: "GUIDED_NOGPS",
+        }
+    )  # fmt: skip
+
+    def decode(self, custom_mode: int) -> FlightMode:
+        if custom_mode == 20:  # GUIDED_NOGPS also follows SET_ATTITUDE_TARGET
+            return FlightMode.OFFBOARD
+        for mode, number in self.modes.items():
+            if number == custom_mode:
+                return mode
+        return FlightMode.OTHER
+
+    def label(self, custom_mode: int) -> str:
+        return self.names.get(custom_mode, f"MODE{custom_mode}")
+
+    def set_mode_params(self, mode: FlightMode) -> tuple[float, float, float]:
+        return float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(self.modes[mode]), 0.0
+
+
+def modes_for(autopilot: str) -> AutopilotModes:
+    """The mode personality named in the profile (``link.autopilot``)."""
+    if autopilot == "px4":
+        return Px4Modes()
+    if autopilot == "arducopter":
+        return ArduCopterModes()
+    raise KeyError(f"no mode personality for autopilot '{autopilot}'")

@@ -1,0 +1,125 @@
+"""Setpoints the link streams to the autopilot, and their MAVLink encodings (pure functions).
+
+Frames: quaternions are (w, x, y, z) rotating body FRD into NED; velocities and accelerations
+are NED (m/s, m/s^2); yaw rates are rad/s about body z (down) for attitude setpoints and about
+NED z (down) for velocity setpoints, as MAVLink defines them.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from pymavlink.dialects.v20 import common as mavlink
+
+# SET_ATTITUDE_TARGET: ignore body roll and pitch rate -> attitude + yaw rate + thrust.
+ATTITUDE_TYPE_MASK = (
+    mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
+    | mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
+)
+_POS_IGNORE = (
+    mavlink.POSITION_TARGET_TYPEMASK_X_IGNORE
+    | mavlink.POSITION_TARGET_TYPEMASK_Y_IGNORE
+    | mavlink.POSITION_TARGET_TYPEMASK_Z_IGNORE
+)
+_ACC_IGNORE = (
+    mavlink.POSITION_TARGET_TYPEMASK_AX_IGNORE
+    | mavlink.POSITION_TARGET_TYPEMASK_AY_IGNORE
+    | mavlink.POSITION_TARGET_TYPEMASK_AZ_IGNORE
+)
+# SET_POSITION_TARGET_LOCAL_NED: velocity + acceleration feed-forward + yaw rate (1031) ...
+VELOCITY_ACCEL_TYPE_MASK = _POS_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE
+# ... or velocity + yaw rate only (1479).
+VELOCITY_TYPE_MASK = VELOCITY_ACCEL_TYPE_MASK | _ACC_IGNORE
+
+
+def _finite(values: tuple[float, ...], what: str) -> None:
+    if not all(math.isfinite(v) for v in values):
+        raise ValueError(f"{what} must be finite, got {values}")
+
+
+@dataclass(frozen=True)
+class AttitudeSetpoint:
+    """Attitude ``q`` (w, x, y, z; body FRD -> NED), body yaw rate (rad/s), thrust in 0..1.
+
+    ``thrust`` is the autopilot's normalized collective thrust (PX4: hover at its hover thrust).
+    """
+
+    q: tuple[float, float, float, float]
+    yaw_rate: float = 0.0
+    thrust: float = 0.5
+
+    def __post_init__(self) -> None:
+        _finite((*self.q, self.yaw_rate, self.thrust), "attitude setpoint")
+        norm = math.sqrt(sum(c * c for c in self.q))
+        if abs(norm - 1.0) > 1e-3:
+            raise ValueError(f"attitude setpoint q must be a unit quaternion, |q| = {norm:.6f}")
+        if not 0.0 <= self.thrust <= 1.0:
+            raise ValueError(f"attitude setpoint thrust must be in 0..1, got {self.thrust}")
+
+
+@dataclass(frozen=True)
+class VelocitySetpoint:
+    """Velocity (m/s, NED), optional acceleration feed-forward (m/s^2, NED), yaw rate (rad/s)."""
+
+    v_ned: tuple[float, float, float]
+    accel_ned: tuple[float, float, float] | None = None
+    yaw_rate: float = 0.0
+
+    def __post_init__(self) -> None:
+        _finite((*self.v_ned, *(self.accel_ned or ()), self.yaw_rate), "velocity setpoint")
+
+
+Setpoint = AttitudeSetpoint | VelocitySetpoint
+
+
+def quat_from_euler(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
+    """(w, x, y, z) of R = Rz(yaw) Ry(pitch) Rx(roll) (ZYX Euler, rad; body FRD -> NED)."""
+    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+    return (
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    )
+
+
+def hold_velocity() -> VelocitySetpoint:
+    """Hold: zero velocity (NED) and zero yaw rate."""
+    return VelocitySetpoint((0.0, 0.0, 0.0), None, 0.0)
+
+
+def hold_attitude(yaw: float, hover_thrust: float) -> AttitudeSetpoint:
+    """Hold: level attitude at heading ``yaw`` (rad, NED) with the hover thrust (0..1)."""
+    return AttitudeSetpoint(quat_from_euler(0.0, 0.0, yaw), 0.0, hover_thrust)
+
+
+def hold_like(sp: Setpoint, yaw: float, hover_thrust: float) -> Setpoint:
+    """The hold setpoint of the same kind as ``sp`` (the autopilot keeps its control mode)."""
+    if isinstance(sp, AttitudeSetpoint):
+        return hold_attitude(yaw, hover_thrust)
+    return hold_velocity()
+
+
+def encode_setpoint(
+    mav: mavlink.MAVLink,
+    sp: Setpoint,
+    time_boot_ms: int,
+    target_system: int,
+    target_component: int,
+) -> mavlink.MAVLink_message:
+    """SET_ATTITUDE_TARGET (type_mask 3) or SET_POSITION_TARGET_LOCAL_NED (frame LOCAL_NED)."""
+    t_ms = int(time_boot_ms) & 0xFFFFFFFF
+    if isinstance(sp, AttitudeSetpoint):
+        return mav.set_attitude_target_encode(
+            t_ms, target_system, target_component, ATTITUDE_TYPE_MASK, list(sp.q),
+            0.0, 0.0, sp.yaw_rate, sp.thrust,
+        )  # fmt: skip
+    accel = sp.accel_ned or (0.0, 0.0, 0.0)
+    mask = VELOCITY_TYPE_MASK if sp.accel_ned is None else VELOCITY_ACCEL_TYPE_MASK
+    return mav.set_position_target_local_ned_encode(
+        t_ms, target_system, target_component, mavlink.MAV_FRAME_LOCAL_NED, mask,
+        0.0, 0.0, 0.0, *sp.v_ned, *accel, 0.0, sp.yaw_rate,
+    )  # fmt: skip
