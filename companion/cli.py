@@ -10,8 +10,12 @@ import importlib
 import sys
 
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "run": ("companion.run_cli", "fly: servo the vehicle onto the target (the daemon)"),
     "features": ("companion.vision.features_cli", "detect the target and print s for one image"),
     "design": ("companion.control.design_cli", "offline robust-NMPC design (K, P, eps, L)"),
+    "plot": ("companion.plot_cli", "paper-style figures (PNG) of a flight log"),
+    "check": ("companion.check", "bench test of a rig: link, camera, detection; then exit"),
+    "teach": ("companion.teach", "measure a* and s* at the pose the vehicle is held at"),
 }
 
 

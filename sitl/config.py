@@ -192,6 +192,9 @@ class MavlinkConfig:
     home_lat_deg: float = 47.397742
     home_lon_deg: float = 8.545594
     home_alt_m: float = 0.0  # AMSL of the ground; NAV_TAKEOFF's param7 is AMSL as in PX4
+    # Forward what is not for the autopilot between the links (PX4's MAV_x_FORWARD), so a GCS
+    # sees the companion's STATUSTEXT and NAMED_VALUE_FLOAT and can command it.
+    forward: bool = True
 
 
 @dataclass(frozen=True)

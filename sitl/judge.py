@@ -47,9 +47,11 @@ def _wrap(a: float) -> float:
 
 
 def true_features(
-    truth: dict[str, np.ndarray], centroid: tuple[float, float, float], z_star: float,
+    truth: dict[str, np.ndarray],
+    centroid: tuple[float, float, float],
+    z_star: float,
     yaw_star: float,
-) -> np.ndarray:  # fmt: skip
+) -> np.ndarray:
     """(T, 7) true x = (s, v^v) at every truth row."""
     yaw = truth["yaw"]
     c, s = np.cos(yaw), np.sin(yaw)
@@ -93,15 +95,18 @@ def judge(
     goal = np.array([centroid[0], centroid[1], centroid[2] - z_star])
     pos = np.array([truth["x"][last], truth["y"][last], truth["z"][last]])
     verdict = Verdict(
-        servo_start_s=start, servo_end_s=end, converged=t_converged is not None,
+        servo_start_s=start,
+        servo_end_s=end,
+        converged=t_converged is not None,
         t_converge_s=None if t_converged is None or start is None else t_converged - start,
         final_pose_error_m=float(np.linalg.norm(pos - goal)),
         final_yaw_error_rad=abs(_wrap(float(truth["yaw"][last]) - yaw_star)),
-        min_state_margin=min(by.values()), min_state_margin_by=by,
+        min_state_margin=min(by.values()),
+        min_state_margin_by=by,
         target_always_in_view=bool(np.all(truth["points_in_image"][mask] >= 1)),
         min_edge_px=float(truth["min_edge_px"][mask].min()),
         final_s_error=float(np.linalg.norm(x[-1, :4] - np.array([0.0, 0.0, 1.0, 0.0]))),
-    )  # fmt: skip
+    )
     if flight_log_path is not None and Path(flight_log_path).exists():
         with Path(flight_log_path).open(newline="") as f:
             rows = [r for r in csv.DictReader(f) if r.get("u1")]

@@ -101,11 +101,15 @@ class Simulation:
                 self.mpegts = MpegTsStreamer.from_config(cam_cfg, opts.instance)
                 facts = camera_facts(cam_cfg, opts.instance)
                 advert = CameraAdvert(
-                    vendor=facts.vendor, model=facts.model, focal_length_mm=facts.focal_length_mm,
-                    sensor_size_mm=facts.sensor_size_mm, resolution=facts.resolution,
-                    frame_rate_hz=facts.frame_rate_hz, uri=facts.uris[0] if facts.uris else "",
+                    vendor=facts.vendor,
+                    model=facts.model,
+                    focal_length_mm=facts.focal_length_mm,
+                    sensor_size_mm=facts.sensor_size_mm,
+                    resolution=facts.resolution,
+                    frame_rate_hz=facts.frame_rate_hz,
+                    uri=facts.uris[0] if facts.uris else "",
                     hfov_deg=round(facts.streams[0].hfov_deg),
-                )  # fmt: skip
+                )
             self.endpoint = MavlinkEndpoint(
                 cfg.mavlink, opts.instance, self, self.params, advert, opts.signing_key
             )
@@ -189,12 +193,22 @@ class Simulation:
         self.truth.write(
             t,
             (
-                t, *v.position_ned, *v.velocity_ned, *v.quaternion, *euler_of(v.quaternion),
-                *v.rates_frd, *self.wind, int(ap.armed), ap.custom_mode, ap.landed_state,
-                int(self.target_hidden(t)), int(min_edge >= 0), min_edge,
+                t,
+                *v.position_ned,
+                *v.velocity_ned,
+                *v.quaternion,
+                *euler_of(v.quaternion),
+                *v.rates_frd,
+                *self.wind,
+                int(ap.armed),
+                ap.custom_mode,
+                ap.landed_state,
+                int(self.target_hidden(t)),
+                int(min_edge >= 0),
+                min_edge,
                 self.frame_number,
             ),
-        )  # fmt: skip
+        )
 
     def run(self) -> None:
         """Tick until ``stop()`` or the duration; pace to ``speed`` x real time."""
@@ -223,7 +237,9 @@ class Simulation:
                     if not ready:
                         break
                     self.endpoint.poll(self.t)
-            self.endpoint.poll(self.t)
+            # One select() per tick is cheaper than a failing recvfrom() per socket.
+            if select.select(fds, [], [], 0)[0]:
+                self.endpoint.poll(self.t)
         self.wall_elapsed = time.perf_counter() - start
 
     def close(self) -> None:

@@ -16,10 +16,34 @@ from pathlib import Path
 from typing import Any
 
 COLUMNS = (
-    "t", "x", "y", "z", "vx", "vy", "vz", "qw", "qx", "qy", "qz", "roll", "pitch", "yaw",
-    "p", "q", "r", "wx", "wy", "wz", "armed", "custom_mode", "landed_state", "target_hidden",
-    "points_in_image", "min_edge_px", "frame_number",
-)  # fmt: skip
+    "t",
+    "x",
+    "y",
+    "z",
+    "vx",
+    "vy",
+    "vz",
+    "qw",
+    "qx",
+    "qy",
+    "qz",
+    "roll",
+    "pitch",
+    "yaw",
+    "p",
+    "q",
+    "r",
+    "wx",
+    "wy",
+    "wz",
+    "armed",
+    "custom_mode",
+    "landed_state",
+    "target_hidden",
+    "points_in_image",
+    "min_edge_px",
+    "frame_number",
+)
 
 
 class TruthLog:

@@ -9,39 +9,17 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import random
 import signal
-import socket
 import subprocess
 import sys
 import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-PROFILE = ROOT / "config" / "sitl.yaml"
-BASE_PORTS = (14580, 14540, 18570, 5600, 5700)
+from flightlib import PROFILE, ROOT, free_instance
 
-
-def _port_free(port: int) -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        try:
-            s.bind(("0.0.0.0", port))
-        except OSError:
-            return False
-    return True
-
-
-def free_instance(rng: random.Random | None = None) -> int:
-    """An --instance number whose UDP ports are all free right now."""
-    rng = rng or random.Random()
-    for _ in range(200):
-        n = rng.randint(20, 190)
-        if all(_port_free(base + n) for base in BASE_PORTS):
-            return n
-    raise RuntimeError("no free SITL instance ports")
+__all__ = ["PROFILE", "ROOT", "SitlProcess", "free_instance", "running_sitl", "start_sitl"]
 
 
 @dataclass

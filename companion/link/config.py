@@ -62,6 +62,12 @@ class LinkConfig:
     ``offboard_prime_s``: autopilot seconds of streamed setpoints before asking for OFFBOARD.
     ``signing_key_file``: MAVLink 2 signing key (64 hex digits, 32 raw bytes or a passphrase
     whose SHA-256 is the key); null = no signing. ``tlog_path``: telemetry log, null = none.
+    ``backend``: ``pymavlink`` or ``mavsdk`` (MAVSDK 4, which cannot sign: no signing key).
+    ``watchdog_s``: autopilot seconds a setpoint may go unrenewed in OFFBOARD before the mavsdk
+    backend replaces it by a hold (MAVSDK re-sends the last setpoint forever by itself).
+    ``mavsdk_velocity_p``: the autopilot's velocity P gains (1/s; PX4 MPC_XY_VEL_P_ACC twice,
+    MPC_Z_VEL_P_ACC): MAVSDK cannot send an acceleration feed-forward with a velocity, so the
+    mavsdk backend adds acceleration / gain to the velocity setpoint instead.
     """
 
     url: str = field(default="udpin://0.0.0.0:14540", metadata=check(_url_ok, "bad link url"))
@@ -89,6 +95,20 @@ class LinkConfig:
     signing_link_id: int = field(default=0, metadata=check(lambda v: 0 <= v <= 255, "0..255"))
     accept_unsigned: bool = False
     tlog_path: str | None = None
+    backend: Literal["pymavlink", "mavsdk"] = "pymavlink"
+    watchdog_s: float = field(default=0.3, metadata=positive())
+    mavsdk_velocity_p: tuple[float, float, float] = field(
+        default=(1.8, 1.8, 4.0),
+        metadata=check(lambda v: all(c > 0 for c in v), "gains must be > 0 (1/s)"),
+    )
+
+    def __post_init__(self) -> None:
+        if self.backend == "mavsdk" and self.signing_key_file is not None:
+            raise ProfileError(
+                "signing_key_file",
+                "the mavsdk backend cannot sign MAVLink 2 messages (MAVSDK 4 has no signing):"
+                " remove the key or use backend: pymavlink",
+            )
 
     @property
     def parsed_url(self) -> LinkUrl:

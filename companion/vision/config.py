@@ -187,7 +187,7 @@ def load_vision_profile(
     camera = build(CameraModel, doc["camera"], "camera")
     target = build(TargetModel, doc["target"], "target")
     vision = build(VisionConfig, doc.get("vision"), "vision")
-    desired = build(DesiredConfig, doc.get("desired"), "desired")
+    desired = build(DesiredConfig, doc.get("desired"), "desired").resolved(Path(path).parent)
     count = vision.detector.expected_count
     if count is not None and count != len(target.points_m):
         raise ProfileError(

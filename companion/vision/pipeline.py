@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from companion.desired import DesiredConfig
+from companion.desired import DesiredConfig, load_taught
 from companion.vision.attitude import (
     AttitudeHistory,
     AttitudeTooNewError,
@@ -66,12 +66,16 @@ class FeatureModel:
 def make_feature_model(
     camera: CameraModel, target: TargetModel, desired: DesiredConfig
 ) -> FeatureModel:
-    """The profile's feature model; a* from ``desired.a_star_m2`` or the target geometry."""
+    """The profile's feature model; a* (and s4*) from ``desired.taught_file`` when set, else
+    a* from ``desired.a_star_m2`` or the target geometry."""
     lam = camera.focal_length_m
     a_star = desired.a_star_m2
     if a_star is None:
         a_star = a_star_from_target(target.points_m, desired.height_m, lam)
     offset = s4_at_desired(target.points_m, desired.height_m, desired.yaw_rad, lam)
+    if desired.taught_file is not None:
+        taught = load_taught(desired.taught_file)
+        a_star, offset = taught.a_star_m2, taught.s_star[3]
     return FeatureModel(camera, lam, a_star, offset, camera_to_body(camera))
 
 

@@ -111,6 +111,8 @@ class MavlinkEndpoint:
                 link.enable_signing(signing_key, link_id)
         self.commands = AutopilotCommands(world.autopilot, cfg.home_alt_m, self)
         self.dropped: Counter[str] = Counter()
+        self._forward = cfg.forward
+        self.forwarded = 0
         self._api_cut_until = -1.0
         self._after_ack: list[tuple[Any, Any]] = []
         self._heartbeat_due = 0.0
@@ -160,10 +162,21 @@ class MavlinkEndpoint:
     def send_once(self, link: UdpLink, msg_id: int) -> bool:
         mav = _Deferred(link.tx(AUTOPILOT_COMPONENT), self._after_ack)
         if msg_id == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
-            mav.send(mav.autopilot_version_encode(
-                CAPABILITIES, FLIGHT_SW_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8,
-                0x26AC, 0x0011, 0x5349544C00000000 + self.system_id,
-            ))  # fmt: skip
+            mav.send(
+                mav.autopilot_version_encode(
+                    CAPABILITIES,
+                    FLIGHT_SW_VERSION,
+                    0,
+                    0,
+                    0,
+                    [0] * 8,
+                    [0] * 8,
+                    [0] * 8,
+                    0x26AC,
+                    0x0011,
+                    0x5349544C00000000 + self.system_id,
+                )
+            )
             return True
         if msg_id == mavlink.MAVLINK_MSG_ID_PROTOCOL_VERSION:
             mav.send(mav.protocol_version_encode(200, 100, 200, [0] * 8, [0] * 8))
@@ -194,11 +207,28 @@ class MavlinkEndpoint:
         self._update_cut(t)
         for link in self.links:
             for msg in link.poll():
+                if self._forward and not self._for_autopilot(msg):
+                    self._relay(link, msg)
                 try:
                     self._handle(t, link, msg)
                 except Exception as exc:  # one bad message must never stop the vehicle
                     self.dropped[f"error in {msg.get_type()}"] += 1
                     log.warning("dropped %s: %s", msg.get_type(), exc)
+
+    def _for_autopilot(self, msg: Any) -> bool:
+        """Addressed to this vehicle's autopilot (or camera) only: not forwarded."""
+        ts = getattr(msg, "target_system", None)
+        if ts is None:
+            return False  # broadcast by nature (HEARTBEAT, STATUSTEXT, NAMED_VALUE_FLOAT...)
+        tc = getattr(msg, "target_component", 0)
+        return ts == self.system_id and tc in (AUTOPILOT_COMPONENT, CAMERA_COMPONENT)
+
+    def _relay(self, source: UdpLink, msg: Any) -> None:
+        buf = msg.get_msgbuf()
+        for link in self.links:
+            if link is not source:
+                link.send_raw(bytes(buf))
+                self.forwarded += 1
 
     def _handle(self, t: float, link: UdpLink, msg: Any) -> None:
         kind = msg.get_type()
@@ -218,16 +248,25 @@ class MavlinkEndpoint:
             return
         if kind == "SET_ATTITUDE_TARGET":
             ok = ap.setpoint_attitude(
-                t, msg.type_mask, tuple(msg.q),
-                (msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate), msg.thrust,
-            )  # fmt: skip
+                t,
+                msg.type_mask,
+                tuple(msg.q),
+                (msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate),
+                msg.thrust,
+            )
             if not ok:
                 self.dropped["rejected SET_ATTITUDE_TARGET"] += 1
         elif kind == "SET_POSITION_TARGET_LOCAL_NED":
             ok = ap.setpoint_local_ned(
-                t, msg.coordinate_frame, msg.type_mask, (msg.x, msg.y, msg.z),
-                (msg.vx, msg.vy, msg.vz), (msg.afx, msg.afy, msg.afz), msg.yaw, msg.yaw_rate,
-            )  # fmt: skip
+                t,
+                msg.coordinate_frame,
+                msg.type_mask,
+                (msg.x, msg.y, msg.z),
+                (msg.vx, msg.vy, msg.vz),
+                (msg.afx, msg.afy, msg.afz),
+                msg.yaw,
+                msg.yaw_rate,
+            )
             if not ok:
                 self.dropped["rejected SET_POSITION_TARGET_LOCAL_NED"] += 1
         elif kind == "SET_MODE":
@@ -290,30 +329,56 @@ class MavlinkEndpoint:
         mav = _Deferred(link.tx(CAMERA_COMPONENT), self._after_ack)
         t_ms = int(self.world.t * 1000) & 0xFFFFFFFF
         if wanted == mavlink.MAVLINK_MSG_ID_CAMERA_INFORMATION:
-            mav.send(mav.camera_information_encode(
-                t_ms, _fixed(cam.vendor, 32), _fixed(cam.model, 32), 1, cam.focal_length_mm,
-                cam.sensor_size_mm[0], cam.sensor_size_mm[1], cam.resolution[0], cam.resolution[1],
-                0, mavlink.CAMERA_CAP_FLAGS_HAS_VIDEO_STREAM, 0, b"",
-            ))  # fmt: skip
+            mav.send(
+                mav.camera_information_encode(
+                    t_ms,
+                    _fixed(cam.vendor, 32),
+                    _fixed(cam.model, 32),
+                    1,
+                    cam.focal_length_mm,
+                    cam.sensor_size_mm[0],
+                    cam.sensor_size_mm[1],
+                    cam.resolution[0],
+                    cam.resolution[1],
+                    0,
+                    mavlink.CAMERA_CAP_FLAGS_HAS_VIDEO_STREAM,
+                    0,
+                    b"",
+                )
+            )
             return ACCEPTED
         if wanted == mavlink.MAVLINK_MSG_ID_VIDEO_STREAM_INFORMATION:
-            mav.send(mav.video_stream_information_encode(
-                1, 1, mavlink.VIDEO_STREAM_TYPE_RTPUDP, mavlink.VIDEO_STREAM_STATUS_FLAGS_RUNNING,
-                cam.frame_rate_hz, cam.resolution[0], cam.resolution[1], 0, 0, cam.hfov_deg,
-                b"sitl-camera", cam.uri.encode()[:160],
-            ))  # fmt: skip
+            mav.send(
+                mav.video_stream_information_encode(
+                    1,
+                    1,
+                    mavlink.VIDEO_STREAM_TYPE_RTPUDP,
+                    mavlink.VIDEO_STREAM_STATUS_FLAGS_RUNNING,
+                    cam.frame_rate_hz,
+                    cam.resolution[0],
+                    cam.resolution[1],
+                    0,
+                    0,
+                    cam.hfov_deg,
+                    b"sitl-camera",
+                    cam.uri.encode()[:160],
+                )
+            )
             return ACCEPTED
         return UNSUPPORTED
 
     def counters(self) -> dict[str, Any]:
         """Everything received and refused, per link and per reason."""
-        out: dict[str, Any] = {"dropped": dict(self.dropped)}
+        out: dict[str, Any] = {"dropped": dict(self.dropped), "forwarded": self.forwarded}
         for link in self.links:
             c = link.counters
             out[link.name] = {
-                "datagrams": c.datagrams, "messages": c.messages, "bad_data": c.bad_data,
-                "bad_signature": c.bad_signature, "reasons": dict(c.by_reason),
-            }  # fmt: skip
+                "datagrams": c.datagrams,
+                "messages": c.messages,
+                "bad_data": c.bad_data,
+                "bad_signature": c.bad_signature,
+                "reasons": dict(c.by_reason),
+            }
         return out
 
     def close(self) -> None:

@@ -159,9 +159,19 @@ def build_highres_imu(mav: mavlink.MAVLink, w: WorldView) -> mavlink.MAVLink_mes
     alt = w.home.alt_m - e.position_ned[2]
     pressure_hpa = 1013.25 * (1.0 - 2.25577e-5 * alt) ** 5.25588
     return mav.highres_imu_encode(
-        _us(w.t), *e.specific_force_frd, *e.rates_frd, 0.21, 0.01, 0.42,
-        pressure_hpa, 0.0, alt, 25.0, 0x1FFF, 0,
-    )  # fmt: skip
+        _us(w.t),
+        *e.specific_force_frd,
+        *e.rates_frd,
+        0.21,
+        0.01,
+        0.42,
+        pressure_hpa,
+        0.0,
+        alt,
+        25.0,
+        0x1FFF,
+        0,
+    )
 
 
 def build_global_position_int(mav: mavlink.MAVLink, w: WorldView) -> mavlink.MAVLink_message:
@@ -170,18 +180,33 @@ def build_global_position_int(mav: mavlink.MAVLink, w: WorldView) -> mavlink.MAV
     hdg = math.degrees(euler_of(e.q)[2]) % 360.0
     vn, ve, vd = e.velocity_ned
     return mav.global_position_int_encode(
-        _ms(w.t), int(lat * 1e7), int(lon * 1e7), int(alt * 1000), int(-e.position_ned[2] * 1000),
-        int(vn * 100), int(ve * 100), int(vd * 100), int(hdg * 100) % 36000,
-    )  # fmt: skip
+        _ms(w.t),
+        int(lat * 1e7),
+        int(lon * 1e7),
+        int(alt * 1000),
+        int(-e.position_ned[2] * 1000),
+        int(vn * 100),
+        int(ve * 100),
+        int(vd * 100),
+        int(hdg * 100) % 36000,
+    )
 
 
 def build_gps_raw_int(mav: mavlink.MAVLink, w: WorldView) -> mavlink.MAVLink_message:
     lat, lon, alt = ned_to_geodetic(w.home, w.estimate.position_ned)
     vn, ve, _ = w.estimate.velocity_ned
     return mav.gps_raw_int_encode(
-        _us(w.t), mavlink.GPS_FIX_TYPE_3D_FIX, int(lat * 1e7), int(lon * 1e7), int(alt * 1000),
-        80, 110, int(math.hypot(vn, ve) * 100), 0, 14,
-    )  # fmt: skip
+        _us(w.t),
+        mavlink.GPS_FIX_TYPE_3D_FIX,
+        int(lat * 1e7),
+        int(lon * 1e7),
+        int(alt * 1000),
+        80,
+        110,
+        int(math.hypot(vn, ve) * 100),
+        0,
+        14,
+    )
 
 
 def build_sys_status(mav: mavlink.MAVLink, w: WorldView) -> mavlink.MAVLink_message:
@@ -205,9 +230,18 @@ def build_home_position(mav: mavlink.MAVLink, w: WorldView) -> mavlink.MAVLink_m
     hx, hy, hz = w.autopilot.home_ned
     lat, lon, alt = ned_to_geodetic(w.home, (hx, hy, hz))
     return mav.home_position_encode(
-        int(lat * 1e7), int(lon * 1e7), int(alt * 1000), hx, hy, hz, [1.0, 0.0, 0.0, 0.0],
-        NAN, NAN, NAN, _us(w.t),
-    )  # fmt: skip
+        int(lat * 1e7),
+        int(lon * 1e7),
+        int(alt * 1000),
+        hx,
+        hy,
+        hz,
+        [1.0, 0.0, 0.0, 0.0],
+        NAN,
+        NAN,
+        NAN,
+        _us(w.t),
+    )
 
 
 def build_attitude_target(mav: mavlink.MAVLink, w: WorldView) -> mavlink.MAVLink_message:
@@ -227,9 +261,21 @@ def build_sim_state(mav: mavlink.MAVLink, w: WorldView) -> mavlink.MAVLink_messa
     roll, pitch, yaw = euler_of(v.quaternion)
     lat, lon, alt = ned_to_geodetic(w.home, v.position_ned)
     return mav.sim_state_encode(
-        *v.quaternion, roll, pitch, yaw, *v.specific_force_frd, *v.rates_frd,
-        lat, lon, alt, 0.0, 0.0, *v.velocity_ned, int(lat * 1e7), int(lon * 1e7),
-    )  # fmt: skip
+        *v.quaternion,
+        roll,
+        pitch,
+        yaw,
+        *v.specific_force_frd,
+        *v.rates_frd,
+        lat,
+        lon,
+        alt,
+        0.0,
+        0.0,
+        *v.velocity_ned,
+        int(lat * 1e7),
+        int(lon * 1e7),
+    )
 
 
 Builder = Callable[[mavlink.MAVLink, WorldView], mavlink.MAVLink_message]

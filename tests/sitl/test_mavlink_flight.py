@@ -10,6 +10,8 @@ from mavclient import PX4_AUTO_LAND, PX4_AUTO_LOITER, PX4_OFFBOARD, MavClient, p
 from pymavlink.dialects.v20 import common as mavlink
 from sitl_process import running_sitl
 
+from sitl.autopilot.quat import from_euler as quat_from_euler
+
 pytestmark = pytest.mark.integration
 ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
 HOVER_THROTTLE = 1.2 * 9.8 / (4 * 5.88)
@@ -27,18 +29,6 @@ def stream_for(client: MavClient, sim_seconds: float, send) -> object:
                 next_send = msg.time_boot_ms + 50
             if msg.time_boot_ms - start >= sim_seconds * 1000:
                 return client.recv("LOCAL_POSITION_NED")
-
-
-def quat_from_euler(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
-    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
-    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
-    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
-    return (
-        cr * cp * cy + sr * sp * sy,
-        sr * cp * cy - cr * sp * sy,
-        cr * sp * cy + sr * cp * sy,
-        cr * cp * sy - sr * sp * cy,
-    )
 
 
 def test_pymavlink_client_flies_takeoff_offboard_and_land(tmp_path):

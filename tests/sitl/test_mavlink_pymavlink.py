@@ -232,3 +232,48 @@ def test_unknown_mode_is_denied(hover):
     _, client = hover
     assert client.set_mode((9, 0)) != ACCEPTED
     assert math.isfinite(client.recv("ATTITUDE").roll)
+
+
+def test_setpoint_flood_with_nan_and_absurd_values_keeps_the_vehicle_flying(hover):
+    sitl, client = hover
+    nan = float("nan")
+    z0 = client.recv("LOCAL_POSITION_NED").z
+    mav = client.conn.mav
+    for i in range(2000):
+        if i % 3 == 0:
+            mav.set_position_target_local_ned_send(
+                0, sitl.system_id, 1, 1, 0, nan, 0, 0, 1e9, -1e9, nan, 1e6, 0, 0, nan, 1e3
+            )
+        elif i % 3 == 1:
+            mav.set_attitude_target_send(0, sitl.system_id, 1, 0, [nan, 0, 0, 0], 1e9, 0, 0, 7.0)
+        else:
+            mav.set_attitude_target_send(0, sitl.system_id, 1, 0, [0, 1, 0, 0], 0, 0, 0, 1.0)
+    hb = client.wait_heartbeat()
+    assert px4_mode(hb.custom_mode) == PX4_AUTO_LOITER  # setpoints alone never change the mode
+    assert hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+    assert abs(client.recv("LOCAL_POSITION_NED").z - z0) < 0.2
+
+
+def test_messages_not_for_the_autopilot_are_forwarded_to_the_gcs(hover):
+    sitl, client = hover
+    from pymavlink import mavutil
+
+    gcs = mavutil.mavlink_connection(
+        f"udpout:127.0.0.1:{18570 + sitl.instance}", source_system=255, dialect="common"
+    )
+    try:
+        gcs.mav.heartbeat_send(6, 8, 0, 0, 0)  # makes the GCS link answer this socket
+        assert gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=5) is not None
+        deadline = time.monotonic() + 5
+        seen: set[str] = set()
+        while time.monotonic() < deadline and seen != {"STATUSTEXT", "NAMED_VALUE_FLOAT"}:
+            client.conn.mav.statustext_send(6, b"IBVS: hello GCS")
+            client.conn.mav.named_value_float_send(0, b"s1", 0.5)
+            msg = gcs.recv_match(
+                type=["STATUSTEXT", "NAMED_VALUE_FLOAT"], blocking=True, timeout=0.3
+            )
+            if msg is not None and msg.get_srcSystem() == 245:  # from the companion's side
+                seen.add(msg.get_type())
+        assert seen == {"STATUSTEXT", "NAMED_VALUE_FLOAT"}
+    finally:
+        gcs.close()

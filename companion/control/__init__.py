@@ -1,0 +1,14 @@
+"""Robust NMPC of the IBVS model (SPEC.md sections 4-6): model, offline design, solver, setpoints.
+
+Modules, one job each:
+
+- ``config``      -- the ``control:`` profile section as frozen dataclasses.
+- ``model``       -- f(x, u) of SPEC.md section 4, written once for numpy and CasADi; RK4.
+- ``visibility``  -- target points in the *real* image, projected through the attitude implied
+  by h (beyond the paper).
+- ``design``      -- the offline design of Remark 1 (K, P, eps, L, margins, conditions).
+- ``design_cli``  -- ``companion design --profile P``.
+- ``nmpc``        -- :class:`RobustNMPC`, problem P and Algorithm 1, never raising in the loop.
+- ``setpoints``   -- (h, psidot) -> attitude / velocity targets for the autopilot.
+- ``closed_loop`` -- a closed-loop simulator on the numpy model with bounded disturbances.
+"""

@@ -1,0 +1,258 @@
+"""The ``control:`` profile section as frozen dataclasses (built with ``companion.schema``).
+
+Every bound is named for what it bounds: ``s_max`` (image moments, dimensionless), ``v_max``
+(velocity in V, m/s), ``h_max`` (the acceleration input h in V, m/s^2) and ``yaw_rate_max``
+(rad/s). The paper's ``umax = (0.3, 2, 2, 2)`` is ``yaw_rate_max: 0.3`` and ``h_max: [2, 2, 2]``
+(SPEC.md section 6).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import yaml
+
+from companion.desired import DesiredConfig
+from companion.schema import ProfileError, build, check, non_negative, positive
+
+
+def _all_positive(why: str = "every entry must be > 0") -> dict[str, Any]:
+    return check(lambda v: all(x > 0 for x in v), why)
+
+
+@dataclass(frozen=True)
+class WeightsConfig:
+    """Diagonals of the stage weights Q (7, on x - xr) and R (4, on u)."""
+
+    q_diag: tuple[float, float, float, float, float, float, float] = field(
+        default=(100.0,) * 7, metadata=_all_positive()
+    )
+    r_diag: tuple[float, float, float, float] = field(default=(50.0,) * 4, metadata=_all_positive())
+
+
+@dataclass(frozen=True)
+class BoundsConfig:
+    """The boxes X = S x V and U: ``|s| <= s_max``, ``|v^v| <= v_max`` (m/s, V),
+    ``|h| <= h_max`` (m/s^2, V), ``|psidot| <= yaw_rate_max`` (rad/s)."""
+
+    s_max: tuple[float, float, float, float] = field(
+        default=(1.0, 1.0, 4.0, 3.14), metadata=_all_positive()
+    )
+    v_max: tuple[float, float, float] = field(default=(0.5, 0.5, 0.5), metadata=_all_positive())
+    h_max: tuple[float, float, float] = field(default=(2.0, 2.0, 2.0), metadata=_all_positive())
+    yaw_rate_max: float = field(default=0.3, metadata=positive())
+
+    @property
+    def x_max(self) -> np.ndarray:
+        """(7,) state bound, x = (s, v^v)."""
+        return np.array(self.s_max + self.v_max)
+
+    @property
+    def u_max(self) -> np.ndarray:
+        """(4,) input bound, u = (h, psidot)."""
+        return np.array((*self.h_max, self.yaw_rate_max))
+
+
+@dataclass(frozen=True)
+class TerminalConfig:
+    """Terminal constraint ``|x(T) - xr|_P <= eps``.
+
+    ``penalty``: exact L1 penalty ``penalty_weight * max(0, |x_N - xr|_P^2 - eps^2)`` (the hard
+    form is infeasible from the paper's s(0) at T = 0.4 s, SPEC.md section 5); ``hard``: the
+    constraint itself; ``off``: neither (the paper's experiment).
+    """
+
+    mode: Literal["penalty", "hard", "off"] = "penalty"
+    penalty_weight: float = field(default=1.0e3, metadata=positive())
+
+
+@dataclass(frozen=True)
+class SolverConfig:
+    """NLP solver of problem P.
+
+    ``method``: ``sqpmethod`` (with ``qpsol``), ``ipopt`` (nlpsol, warm-started, the
+    reference kept selectable), ``opti_ipopt`` (CasADi Opti + IPOPT at its default options: the
+    paper's set-up, for benchmarks), ``fatrop``. ``rti`` limits sqpmethod to one QP per solve
+    (a real-time iteration: faster, but its inputs differ from the converged ones).
+    ``backup_qpsol``: for sqpmethod, a second QP solver tried when the first fails (qrqp is
+    fast but stalls on some indefinite QPs that qpOASES solves); ``none`` disables it.
+    ``max_iter`` bounds the SQP iterations, ``qp_max_iter`` qrqp's iterations per QP.
+    ``jit`` compiles the problem's functions with gcc (cached under ``cache_dir``); without a
+    compiler it falls back to the interpreted path with a logged warning. ``options`` are
+    passed to the CasADi plugin as they are (they override the tuned defaults).
+    """
+
+    method: Literal["sqpmethod", "ipopt", "opti_ipopt", "fatrop"] = "sqpmethod"
+    qpsol: Literal["qrqp", "hpipm", "osqp", "qpoases"] = "qrqp"
+    backup_qpsol: Literal["none", "qrqp", "hpipm", "osqp", "qpoases"] = "qpoases"
+    jit: bool = True
+    rti: bool = False
+    max_iter: int = field(default=50, metadata=positive())
+    qp_max_iter: int = field(default=100, metadata=positive())
+    tol: float = field(default=1.0e-8, metadata=positive())
+    cache_dir: str = "~/.cache/ibvs-companion/jit"
+    options: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class VisibilityCamera:
+    """The camera facts the real-image constraint needs (the lead maps the vision CameraModel).
+
+    ``focal_length_m`` lambda and ``pixel_size_m`` give the focal length in pixels;
+    ``sensor_px`` = (width, height) of the pixel grid the margin is counted on;
+    ``principal_point_px`` = (cx, cy), null = the sensor centre. ``target_points_m`` are the
+    target points (m) in NED on the ground plane (x north, y east; z ignored), as in ``target:``.
+    """
+
+    focal_length_m: float = field(metadata=positive())
+    pixel_size_m: float = field(metadata=positive())
+    sensor_px: tuple[int, int] = field(metadata=_all_positive())
+    target_points_m: tuple[tuple[float, ...], ...] = field(
+        metadata=check(
+            lambda v: len(v) >= 2 and all(len(p) in (2, 3) for p in v),
+            "needs >= 2 points of 2 or 3 coordinates",
+        )
+    )
+    principal_point_px: tuple[float, float] | None = None
+
+    @property
+    def focal_px(self) -> float:
+        return self.focal_length_m / self.pixel_size_m
+
+    @property
+    def centre_px(self) -> tuple[float, float]:
+        if self.principal_point_px is not None:
+            return self.principal_point_px
+        return (self.sensor_px[0] / 2.0, self.sensor_px[1] / 2.0)
+
+
+@dataclass(frozen=True)
+class VisibilityConfig:
+    """Keep every target point inside the *real* image with ``margin_px`` to spare, projected
+    through the attitude implied by h at each predicted step (beyond the paper).
+
+    ``camera`` null: :func:`load_control_profile` fills it from the profile's top-level
+    ``camera:`` and ``target:`` sections.
+    """
+
+    enabled: bool = False
+    margin_px: float = field(default=20.0, metadata=non_negative())
+    camera: VisibilityCamera | None = None
+
+
+@dataclass(frozen=True)
+class DesignConfig:
+    """Choices of the offline design (Remark 1); see :mod:`companion.control.design`.
+
+    ``kappa_fraction``: kappa = fraction * (-max Re eig(A + BK)), so kappa < -lmax(A_K).
+    ``lipschitz_samples`` random points of X x U (plus all vertices) where the P-norm of
+    df/dx is evaluated; ``lipschitz_margin`` multiplies the largest value found.
+    """
+
+    kappa_fraction: float = field(
+        default=0.5, metadata=check(lambda v: 0 < v < 1, "must be in (0, 1)")
+    )
+    lipschitz_samples: int = field(default=20000, metadata=positive())
+    lipschitz_margin: float = field(default=1.05, metadata=check(lambda v: v >= 1, "must be >= 1"))
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class OutputConfig:
+    """How (h, psidot) reaches the autopilot: ``attitude`` (SET_ATTITUDE_TARGET, thrust
+    normalized as ``hover_thrust * (T/m) / g``) or ``velocity`` (SET_POSITION_TARGET_LOCAL_NED
+    with acceleration feed-forward)."""
+
+    mode: Literal["attitude", "velocity"] = "attitude"
+    hover_thrust: float = field(
+        default=0.5, metadata=check(lambda v: 0 < v < 1, "must be in (0, 1)")
+    )
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    """The ``control:`` section. ``horizon_s`` T and ``delta_s`` the sampling interval delta (s);
+    ``substeps`` RK4 sub-steps per interval in the prediction; ``w_bar`` the disturbance bound
+    (2-norm, units of dx/dt); ``design_file`` the output of ``companion design`` (relative paths
+    are relative to the profile file)."""
+
+    design_file: str
+    horizon_s: float = field(default=0.4, metadata=positive())
+    delta_s: float = field(default=0.1, metadata=positive())
+    substeps: int = field(default=2, metadata=positive())
+    w_bar: float = field(default=0.015, metadata=non_negative())
+    weights: WeightsConfig = field(default_factory=WeightsConfig)
+    bounds: BoundsConfig = field(default_factory=BoundsConfig)
+    terminal: TerminalConfig = field(default_factory=TerminalConfig)
+    dual_mode: bool = True
+    solver: SolverConfig = field(default_factory=SolverConfig)
+    visibility: VisibilityConfig = field(default_factory=VisibilityConfig)
+    design: DesignConfig = field(default_factory=DesignConfig)
+    output: OutputConfig = field(default_factory=OutputConfig)
+
+    def __post_init__(self) -> None:
+        n = self.horizon_s / self.delta_s
+        if abs(n - round(n)) > 1e-9 or round(n) < 1:
+            raise ProfileError(
+                "horizon_s", f"must be a whole number (>= 1) of delta_s, got {self.horizon_s}"
+            )
+
+    @property
+    def n_steps(self) -> int:
+        """N, the number of sampling intervals in the horizon."""
+        return round(self.horizon_s / self.delta_s)
+
+
+def _camera_from_profile(doc: dict[str, Any]) -> VisibilityCamera:
+    """Pick the facts of :class:`VisibilityCamera` from the top-level camera/target sections."""
+    cam = doc.get("camera")
+    tgt = doc.get("target")
+    if not isinstance(cam, dict):
+        raise ProfileError("camera", "missing (control.visibility.camera is null)")
+    if not isinstance(tgt, dict):
+        raise ProfileError("target", "missing (control.visibility.camera is null)")
+    picked: dict[str, Any] = {}
+    for key in ("focal_length_m", "pixel_size_m", "sensor_px"):
+        if key not in cam:
+            raise ProfileError(f"camera.{key}", "missing (needed by control.visibility)")
+        picked[key] = cam[key]
+    if "principal_point_px" in cam:
+        picked["principal_point_px"] = cam["principal_point_px"]
+    if "points_m" not in tgt:
+        raise ProfileError("target.points_m", "missing (needed by control.visibility)")
+    picked["target_points_m"] = tgt["points_m"]
+    return build(VisibilityCamera, picked, "camera")
+
+
+def control_from_mapping(doc: dict[str, Any]) -> tuple[ControlConfig, DesiredConfig]:
+    """Build (control, desired) from a whole profile mapping (see :func:`load_control_profile`)."""
+    if not isinstance(doc, dict):
+        raise ProfileError("<root>", "profile must be a mapping")
+    if "control" not in doc:
+        raise ProfileError("control", "missing")
+    control = build(ControlConfig, doc["control"], "control")
+    desired = build(DesiredConfig, doc.get("desired"), "desired")
+    vis = control.visibility
+    if vis.enabled and vis.camera is None:
+        camera = _camera_from_profile(doc)
+        control = replace(control, visibility=replace(vis, camera=camera))
+    return control, desired
+
+
+def load_control_profile(path: str | Path) -> tuple[ControlConfig, DesiredConfig]:
+    """Read a YAML profile; return its ``control:`` and ``desired:`` sections.
+
+    ``control.design_file`` is resolved against the profile's directory, so the returned
+    config holds an absolute path.
+    """
+    path = Path(path)
+    with path.open(encoding="utf-8") as fh:
+        doc = yaml.safe_load(fh)
+    control, desired = control_from_mapping(doc)
+    design_path = Path(control.design_file).expanduser()
+    if not design_path.is_absolute():
+        design_path = (path.parent / design_path).resolve()
+    return replace(control, design_file=str(design_path)), desired

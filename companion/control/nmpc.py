@@ -1,0 +1,846 @@
+"""Robust NMPC of the IBVS model: problem P (eq. (9)) and Algorithm 1, with a safe fallback.
+
+Decision vector (multiple shooting, stage-wise so structure-exploiting QP solvers see it):
+``w = (x_0, u_0, x_1, u_1, ..., x_{N-1}, u_{N-1}[, sigma], x_N)`` with x (7, s and v^v in V)
+and u (4, h in V [m/s^2] and psidot [rad/s]); for hpipm, which admits no input at stage N,
+the slack is carried as ``(u_{N-1}, nu), (x_N, sigma)`` with ``nu - sigma = 0``. Constraints,
+in order: per stage ``F(x_k, u_k) - x_{k+1} = 0`` (RK4 over delta, ``substeps``) then the
+real-image rows of (x_k, u_k) when enabled; then those of the end of the horizon and the
+terminal row. The measured state enters through the bounds of x_0; the tightened boxes of
+the design file bound x_1..x_N.
+
+Cost: ``delta * sum_k (|x_k - xr|_Q^2 + |u_k|_R^2) + |x_N - xr|_P^2`` (+ ``rho * sigma`` with
+the terminal penalty). Terminal modes: ``penalty`` (exact L1 penalty on
+``|x_N - xr|_P^2 - eps^2 <= sigma``, sigma >= 0), ``hard``, ``off``.
+
+A solve tries, in order: the primary solver from the shifted previous solution, the primary
+from the rollout of the local law (a stale guess can stall the SQP), the backup QP solver.
+:meth:`RobustNMPC.solve` never raises: when nothing converges it returns the last plan's
+next input (Theorem 1's candidate) or ``K (x - xr)`` saturated to U, ``used_fallback=True``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import enum
+import logging
+import math
+import os
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, replace
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from companion.control import visibility as vis
+from companion.control.config import ControlConfig, SolverConfig
+from companion.control.design import Design, design_inputs, fingerprint
+from companion.control.jit import compiled_solver_library
+from companion.control.model import NU, NX, X_REF, f_casadi, rk4
+
+log = logging.getLogger(__name__)
+
+BOUND_TOL = 1e-6  # IPOPT relaxes bounds by ~1e-8; anything beyond this is a real violation
+GAP_TOL = 1e-5
+MAX_STATE = 1e3  # beyond this a measured state is garbage, not a state to solve from
+
+
+class SolveStatus(enum.StrEnum):
+    SOLVED = "solved"
+    NOT_CONVERGED = "not_converged"  # iteration limit, but the iterate is feasible: used
+    DUAL_MODE = "dual_mode"  # inside Omega(eps): u = K (x - xr), no solve
+    INFEASIBLE = "infeasible"
+    FAILED = "failed"
+    INVALID_INPUT = "invalid_input"
+
+
+@dataclass(frozen=True)
+class SolveResult:
+    """One control step. ``u`` (4,) = (h [m/s^2, V], psidot [rad/s]) to apply now;
+    ``x_pred`` (N+1, 7) and ``u_pred`` (N, 4) the predicted nominal trajectory (None on a
+    fallback without a usable prediction); ``solve_time_s`` wall time of the whole call."""
+
+    u: np.ndarray
+    x_pred: np.ndarray | None
+    u_pred: np.ndarray | None
+    status: SolveStatus
+    iterations: int
+    solve_time_s: float
+    in_terminal_set: bool
+    hard_terminal_ok: bool
+    used_fallback: bool
+    fallback: str = ""  # "shifted_plan" (the last plan's next input) or "feedback" (K x^)
+    solver: str = ""  # which solver produced u, e.g. "sqpmethod/qrqp" or its backup
+    cost: float = math.nan
+    message: str = ""
+    t_s: float | None = None
+
+
+@dataclass(frozen=True)
+class ProblemLayout:
+    n: int
+    nw: int
+    ng: int
+    nvis: int
+    has_slack: bool
+    carry: bool = False  # slack also carried as sigma after x_N (hpipm layout)
+
+    def x_index(self, k: int) -> slice:
+        base = k * (NX + NU) + (int(self.has_slack) if k == self.n else 0)
+        return slice(base, base + NX)
+
+    @property
+    def slack_index(self) -> int:
+        """Index of sigma (right after u_{N-1}, before x_N); only with the terminal penalty."""
+        return self.n * (NX + NU)
+
+    def u_index(self, k: int) -> slice:
+        base = k * (NX + NU) + NX
+        return slice(base, base + NU)
+
+    @property
+    def stage_g(self) -> int:
+        return NX + self.nvis
+
+
+class _Problem:
+    """The NLP of problem P as CasADi expressions plus its numeric bounds."""
+
+    def __init__(
+        self,
+        config: ControlConfig,
+        design: Design,
+        z_star: float,
+        desired_yaw: float,
+        stage_local: bool = False,
+    ):
+        n = config.n_steps
+        self.config = config
+        self.z_star = z_star
+        u_max = config.bounds.u_max
+        Q = np.diag(config.weights.q_diag)
+        R = np.diag(config.weights.r_diag)
+        P = design.P
+        xs = ca.SX.sym("xs", NX)
+        us = ca.SX.sym("us", NU)
+        F = ca.Function(
+            "F",
+            [xs, us],
+            [rk4(lambda a, b: f_casadi(a, b, z_star), xs, us, config.delta_s, config.substeps)],
+        )
+        vis_cfg = config.visibility
+        self.geometry: vis.ImageGeometry | None = None
+        V = None
+        if vis_cfg.enabled:
+            if vis_cfg.camera is None:
+                raise ValueError("control.visibility.enabled needs the camera facts")
+            self.geometry = vis.image_geometry(vis_cfg.camera, desired_yaw, vis_cfg.margin_px)
+            V = ca.Function(
+                "V",
+                [xs, us],
+                [ca.vertcat(*vis.aggregated_terms(xs, us, self.geometry, z_star, ca, 200.0))],
+            )
+        nvis = V.size1_out(0) if V is not None else 0
+        mode = config.terminal.mode
+        has_slack = mode == "penalty"
+
+        w: list[Any] = []
+        lbw: list[np.ndarray] = []
+        ubw: list[np.ndarray] = []
+        g: list[Any] = []
+        lbg: list[np.ndarray] = []
+        ubg: list[np.ndarray] = []
+
+        def leq_zero(expr: Any, rows: int) -> None:
+            g.append(expr)
+            lbg.append(np.full(rows, -np.inf))
+            ubg.append(np.zeros(rows))
+
+        X = [ca.SX.sym(f"x{k}", NX) for k in range(n + 1)]
+        U = [ca.SX.sym(f"u{k}", NU) for k in range(n)]
+        eps2 = design.eps**2
+        # hpipm (stage_local) admits no input at stage N, so the penalty's slack is carried as
+        # an 8th "state" sigma of stage N, fed by a 5th input nu of stage N-1 (nu - sigma = 0).
+        carry = stage_local and mode == "penalty"
+        if carry:
+            nu_s = ca.SX.sym("nu_sigma")
+            sigma = ca.SX.sym("sigma")
+        J: Any = 0
+        for k in range(n):
+            w += [X[k], U[k]]
+            # x_0's bounds are overwritten with the measured state at each solve.
+            lbw += [-design.bounds[k], -u_max]
+            ubw += [design.bounds[k], u_max]
+            e = X[k] - X_REF
+            J += config.delta_s * (ca.bilin(Q, e, e) + ca.bilin(R, U[k], U[k]))
+            x_next = F(X[k], U[k])
+            if carry and k == n - 1:
+                w.append(nu_s)
+                lbw.append(np.zeros(1))
+                ubw.append(np.full(1, np.inf))
+                g.append(ca.vertcat(x_next - X[k + 1], nu_s - sigma))
+                lbg.append(np.zeros(NX + 1))
+                ubg.append(np.zeros(NX + 1))
+            else:
+                g.append(x_next - X[k + 1])
+                lbg.append(np.zeros(NX))
+                ubg.append(np.zeros(NX))
+            if V is not None:
+                leq_zero(V(X[k], U[k]), nvis)
+            if stage_local and V is not None and k == n - 1:
+                # hpipm: every row involves one stage, so the end of the horizon is written
+                # on F(x_{N-1}, u_{N-1}) (= x_N when feasible).
+                leq_zero(V(x_next, U[k]), nvis)
+        if V is not None and not stage_local:
+            leq_zero(V(X[n], U[n - 1]), nvis)
+        e_n = X[n] - X_REF
+        if mode == "penalty" and not carry:
+            sigma = ca.SX.sym("sigma")
+            w.append(sigma)
+            lbw.append(np.zeros(1))
+            ubw.append(np.full(1, np.inf))
+        w.append(X[n])
+        lbw.append(-design.bounds[n])
+        ubw.append(design.bounds[n])
+        if carry:
+            w.append(sigma)
+            lbw.append(np.zeros(1))
+            ubw.append(np.full(1, np.inf))
+        if mode == "penalty":
+            J += config.terminal.penalty_weight * sigma
+            leq_zero(ca.bilin(P, e_n, e_n) - eps2 - sigma, 1)
+        elif mode == "hard":
+            leq_zero(ca.bilin(P, e_n, e_n) - eps2, 1)
+        J += ca.bilin(P, e_n, e_n)
+        self.nlp = {"x": ca.vertcat(*w), "f": J, "g": ca.vertcat(*g)}
+        self.lbw = np.concatenate(lbw)
+        self.ubw = np.concatenate(ubw)
+        self.lbg = np.concatenate(lbg)
+        self.ubg = np.concatenate(ubg)
+        self.layout = ProblemLayout(
+            n=n,
+            nw=self.lbw.size,
+            ng=self.lbg.size,
+            nvis=nvis,
+            has_slack=has_slack,
+            carry=carry,
+        )
+        n_term = 0 if mode == "off" else 1
+        # Stage structure for hpipm (stage_local): [x0 u0 .. x_{N-1} u_{N-1} (nu) x_N (sigma)].
+        self.structure = {
+            "N": n,
+            "nx": [NX] * n + [NX + int(carry)],
+            "nu": [NU] * (n - 1) + [NU + int(carry)] + [0],
+            "ng": [nvis] * (n - 1) + [2 * nvis] + [n_term],
+        }
+        self.F = F
+        self.V = V
+        # The saturated local law rolled out over the horizon (dual mode, cold starts).
+        x_in = ca.SX.sym("x0", NX)
+        xk = x_in
+        cols_x, cols_u = [xk], []
+        for _ in range(n):
+            uk = ca.fmin(ca.fmax(ca.mtimes(design.K, xk - X_REF), -u_max), u_max)
+            xk = F(xk, uk)
+            cols_x.append(xk)
+            cols_u.append(uk)
+        self.rollout = ca.Function("rollout", [x_in], [ca.horzcat(*cols_x), ca.horzcat(*cols_u)])
+
+
+def _nlpsol_options(cfg: SolverConfig, structure: dict[str, Any]) -> tuple[str, dict[str, Any]]:
+    """Plugin name and tuned options for ``cfg`` (``cfg.options`` override them)."""
+    if cfg.method == "sqpmethod":
+        qp_opts: dict[str, Any] = {"error_on_fail": False}
+        if cfg.qpsol == "hpipm":
+            tol = {f"res_{r}_max": 1e-10 for r in "gbdm"}
+            qp_opts |= structure | {"hpipm": {"iter_max": 100} | tol}
+        if cfg.qpsol == "qrqp":
+            # A QP that needs many active-set changes is cycling on a degenerate, indefinite
+            # QP; the SQP iteration (or the backup) recovers sooner than qrqp's default of
+            # 1000 would. 100 measured best at N = 4, 20 at N = 20 (max 38 ms, not 440 ms).
+            qp_opts |= {
+                "print_iter": False,
+                "print_header": False,
+                "print_info": False,
+                "max_iter": cfg.qp_max_iter,
+            }
+        elif cfg.qpsol == "osqp":
+            qp_opts |= {"osqp": {"verbose": False}}
+        elif cfg.qpsol == "qpoases":
+            qp_opts |= {"printLevel": "none"}
+        opts: dict[str, Any] = {
+            "qpsol": cfg.qpsol,
+            "qpsol_options": qp_opts,
+            "hessian_approximation": "exact",
+            # Full steps: with the indefinite exact Hessian of the bilinear model the line
+            # search stalled ("search direction too small") near the velocity bounds, where
+            # full steps converge to IPOPT's solution (measured, scripts/bench_nmpc.py).
+            "max_iter_ls": 0,
+            "max_iter": 1 if cfg.rti else cfg.max_iter,
+            "tol_pr": cfg.tol,
+            "tol_du": cfg.tol,
+            "print_header": False,
+            "print_iteration": False,
+            "print_status": False,
+            "print_time": False,
+            "error_on_fail": False,
+        }
+        return "sqpmethod", opts | cfg.options
+    if cfg.method == "ipopt":
+        opts = {
+            "ipopt.print_level": 0,
+            "ipopt.sb": "yes",
+            "print_time": False,
+            "error_on_fail": False,
+            "ipopt.max_iter": cfg.max_iter * 20,
+            "ipopt.tol": cfg.tol,
+            "ipopt.warm_start_init_point": "yes",
+            "ipopt.mu_init": 1e-3,
+            "ipopt.warm_start_bound_push": 1e-9,
+            "ipopt.warm_start_mult_bound_push": 1e-9,
+        }
+        return "ipopt", opts | cfg.options
+    if cfg.method == "fatrop":
+        opts = {
+            "print_time": False,
+            "error_on_fail": False,
+            "structure_detection": "auto",
+            "fatrop.print_level": 0,
+            "fatrop.mu_init": 1e-2,
+            "fatrop.tol": 1e-5,
+        }
+        return "fatrop", opts | cfg.options
+    raise ValueError(f"no nlpsol options for method {cfg.method!r}")
+
+
+@contextlib.contextmanager
+def _quiet_stdout() -> Iterator[None]:
+    """Silence C-level stdout (qpOASES prints a licence banner per instance)."""
+    try:
+        sys.stdout.flush()
+        saved = os.dup(1)
+    except (OSError, ValueError):
+        yield
+        return
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(devnull)
+
+
+class _NlpsolBackend:
+    """An nlpsol Function called through ``Function.buffer`` (about 1 us of call overhead)."""
+
+    def __init__(self, problem: _Problem, cfg: SolverConfig, name: str):
+        plugin, opts = _nlpsol_options(cfg, problem.structure)
+        self.label = f"{plugin}/{cfg.qpsol}" if plugin == "sqpmethod" else plugin
+        with _quiet_stdout():
+            solver = ca.nlpsol(name, plugin, problem.nlp, opts)
+        self.compiled = False
+        if cfg.jit:
+            lib = compiled_solver_library(solver, name, cfg.cache_dir)
+            if lib is not None:
+                with _quiet_stdout():
+                    solver = ca.nlpsol(name, plugin, str(lib), opts)
+                self.compiled = True
+        self.solver = solver
+        lay = problem.layout
+        self.args = {
+            "x0": np.zeros(lay.nw),
+            "p": np.zeros(0),
+            "lbx": problem.lbw.copy(),
+            "ubx": problem.ubw.copy(),
+            "lbg": problem.lbg.copy(),
+            "ubg": problem.ubg.copy(),
+            "lam_x0": np.zeros(lay.nw),
+            "lam_g0": np.zeros(lay.ng),
+        }
+        self.res = {
+            "x": np.zeros(lay.nw),
+            "f": np.zeros(1),
+            "g": np.zeros(lay.ng),
+            "lam_x": np.zeros(lay.nw),
+            "lam_g": np.zeros(lay.ng),
+            "lam_p": np.zeros(0),
+        }
+        self.buf, self.trigger = solver.buffer()
+        for i, key in enumerate(solver.name_in()):
+            self.buf.set_arg(i, memoryview(self.args[key]))
+        for i, key in enumerate(solver.name_out()):
+            self.buf.set_res(i, memoryview(self.res[key]))
+
+    def run(self) -> tuple[bool, str, int]:
+        self.trigger()
+        stats = self.buf.stats()
+        return (
+            bool(stats.get("success", False)),
+            str(stats.get("return_status", "")),
+            int(stats.get("iter_count", -1)),
+        )
+
+
+class _OptiBackend:
+    """CasADi Opti + IPOPT at its default options: the paper's set-up (a reference, slower)."""
+
+    def __init__(self, problem: _Problem, cfg: SolverConfig):
+        lay = problem.layout
+        self.opti = ca.Opti()
+        self.w = self.opti.variable(lay.nw)
+        # Opti parameters must be finite: only the finite bounds are parameters.
+        self.box = np.flatnonzero(np.isfinite(problem.lbw) & np.isfinite(problem.ubw))
+        lower_only = np.flatnonzero(np.isfinite(problem.lbw) & ~np.isfinite(problem.ubw))
+        self.lbx = self.opti.parameter(self.box.size)
+        self.ubx = self.opti.parameter(self.box.size)
+        f = ca.Function("f", [problem.nlp["x"]], [problem.nlp["f"]])
+        gfun = ca.Function("g", [problem.nlp["x"]], [problem.nlp["g"]])
+        self.opti.minimize(f(self.w))
+        self.opti.subject_to(self.opti.bounded(self.lbx, self.w[self.box.tolist()], self.ubx))
+        if lower_only.size:
+            self.opti.subject_to(self.w[lower_only.tolist()] >= problem.lbw[lower_only])
+        gw = gfun(self.w)
+        eq = np.flatnonzero(problem.lbg == problem.ubg)
+        ineq = np.flatnonzero(problem.lbg != problem.ubg)
+        if eq.size:
+            self.opti.subject_to(gw[eq.tolist()] == problem.lbg[eq])
+        if ineq.size:
+            self.opti.subject_to(gw[ineq.tolist()] <= problem.ubg[ineq])
+        # Output options only: the algorithm runs at IPOPT's defaults.
+        self.opti.solver("ipopt", {"print_time": False}, {"print_level": 0, "sb": "yes"})
+        self.args = {
+            "x0": np.zeros(lay.nw),
+            "lbx": problem.lbw.copy(),
+            "ubx": problem.ubw.copy(),
+            "lbg": problem.lbg.copy(),
+            "ubg": problem.ubg.copy(),
+            "lam_x0": np.zeros(lay.nw),
+            "lam_g0": np.zeros(lay.ng),
+        }
+        self.res = {
+            "x": np.zeros(lay.nw),
+            "f": np.zeros(1),
+            "g": np.zeros(lay.ng),
+            "lam_x": np.zeros(lay.nw),
+            "lam_g": np.zeros(lay.ng),
+        }
+        self._gfun = gfun
+        self.compiled = False
+        self.label = "opti/ipopt"
+
+    def run(self) -> tuple[bool, str, int]:
+        self.opti.set_value(self.lbx, self.args["lbx"][self.box])
+        self.opti.set_value(self.ubx, self.args["ubx"][self.box])
+        self.opti.set_initial(self.w, self.args["x0"])
+        try:
+            sol = self.opti.solve()
+            wv = np.asarray(sol.value(self.w)).ravel()
+            stats = sol.stats()
+        except RuntimeError:
+            wv = np.asarray(self.opti.debug.value(self.w)).ravel()
+            stats = self.opti.stats()
+        self.res["x"][:] = wv
+        self.res["g"][:] = np.asarray(self._gfun(wv)).ravel()
+        # Opti's multiplier vector is ordered by its own constraints: not used for warm starts.
+        self.res["lam_x"][:] = 0.0
+        self.res["lam_g"][:] = 0.0
+        return (
+            bool(stats.get("success", False)),
+            str(stats.get("return_status", "")),
+            int(stats.get("iter_count", -1)),
+        )
+
+
+def _box(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(mid, half-width) of [lo, hi] with infinite sides replaced by +-1e30."""
+    lo = np.maximum(lo, -1e30)
+    hi = np.minimum(hi, 1e30)
+    return 0.5 * (lo + hi), 0.5 * (hi - lo)
+
+
+class RobustNMPC:
+    """Problem P solved every ``delta_s`` (Algorithm 1), with dual mode and a safe fallback.
+
+    ``design`` must come from :func:`companion.control.design.design` (or its file) for the
+    same profile numbers: a design made for other numbers (weights, bounds, N, delta, w_bar,
+    z*) is refused here with ValueError. ``z_star`` (m) defaults to the design's z*;
+    ``desired_yaw_rad`` (NED) orients the target for the real-image constraint. Building and
+    compiling happen here, not in the first solve.
+    """
+
+    def __init__(
+        self,
+        config: ControlConfig,
+        design: Design,
+        z_star: float | None = None,
+        desired_yaw_rad: float = 0.0,
+        name: str | None = None,
+    ):
+        self.config = config
+        self.design = design
+        self.z_star = float(design.inputs.get("z_star", 1.0) if z_star is None else z_star)
+        want = fingerprint(design_inputs(config, self.z_star))
+        if design.fingerprint != want:
+            raise ValueError(
+                f"design {design.fingerprint} was made for other profile numbers than this "
+                f"control config ({want}): run `companion design --profile ...`"
+            )
+        self.u_max = config.bounds.u_max
+        cfg = config.solver
+        hpipm = cfg.method == "sqpmethod" and "hpipm" in (cfg.qpsol, cfg.backup_qpsol)
+        self.problem = _Problem(config, design, self.z_star, desired_yaw_rad, stage_local=hpipm)
+        self.layout = self.problem.layout
+        solver_name = name or f"nmpc_{cfg.method}_{cfg.qpsol}_n{self.layout.n}"
+        if cfg.method == "opti_ipopt":
+            self.backend: _NlpsolBackend | _OptiBackend = _OptiBackend(self.problem, cfg)
+        else:
+            self.backend = _NlpsolBackend(self.problem, cfg, solver_name)
+        self.backup: _NlpsolBackend | None = None
+        if cfg.method == "sqpmethod" and cfg.backup_qpsol not in ("none", cfg.qpsol):
+            # The primary's QP options (cfg.options["qpsol_options"]) are not the backup's.
+            extra = {k: v for k, v in cfg.options.items() if k != "qpsol_options"}
+            backup_cfg = replace(cfg, qpsol=cfg.backup_qpsol, rti=False, options=extra)
+            self.backup = _NlpsolBackend(
+                self.problem, backup_cfg, f"nmpc_{cfg.method}_{cfg.backup_qpsol}_n{self.layout.n}"
+            )
+        self._warm_src: _NlpsolBackend | _OptiBackend = self.backend
+        n = self.layout.n
+        self._ro_in = np.zeros(NX)
+        self._ro_x = np.zeros(NX * (n + 1))
+        self._ro_u = np.zeros(NU * n)
+        self._ro_buf, self._ro_trigger = self.problem.rollout.buffer()
+        self._ro_buf.set_arg(0, memoryview(self._ro_in))
+        self._ro_buf.set_res(0, memoryview(self._ro_x))
+        self._ro_buf.set_res(1, memoryview(self._ro_u))
+        self._f_in = (np.zeros(NX), np.zeros(NU))
+        self._f_out = np.zeros(NX)
+        self._f_buf, self._f_trigger = self.problem.F.buffer()
+        self._f_buf.set_arg(0, memoryview(self._f_in[0]))
+        self._f_buf.set_arg(1, memoryview(self._f_in[1]))
+        self._f_buf.set_res(0, memoryview(self._f_out))
+        self._shift_maps_cache = self._shift_maps()
+        self._mid_w, self._half_w = _box(self.problem.lbw, self.problem.ubw)
+        self._half_w[:NX] = 0.0  # x_0 is fixed to the measured state
+        self._mid_g, self._half_g = _box(self.problem.lbg, self.problem.ubg)
+        self._have_warm = False
+        self._t_prev: float | None = None
+        self._plan_u: np.ndarray | None = None
+        self.warmup()
+
+    @property
+    def compiled(self) -> bool:
+        """True when the solver runs generated, compiled code."""
+        return self.backend.compiled
+
+    def warmup(self) -> None:
+        """Throw-away solves (primary and backup) so the first real one pays no first-call
+        costs; qpOASES prints its banner on first use, hence the silenced stdout."""
+        x = X_REF.copy()
+        x[2] = 1.5
+        with _quiet_stdout():
+            self.solve(x)
+            if self.backup is not None:
+                self._cold_start(x)
+                for key in ("x0", "lam_x0", "lam_g0", "lbx", "ubx"):
+                    self.backup.args[key][:] = self.backend.args[key]
+                self.backup.args["lbx"][:NX] = x
+                self.backup.args["ubx"][:NX] = x
+                self.backup.run()
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the warm start (e.g. after a pause of the servo)."""
+        self._have_warm = False
+        self._t_prev = None
+        self._plan_u = None
+
+    # ---------------------------------------------------------------- helpers
+    def fallback_input(self, x: np.ndarray) -> np.ndarray:
+        """``K (x - xr)`` saturated to U (zero input if x is not finite)."""
+        if not np.all(np.isfinite(x)):
+            return np.zeros(NU)
+        return self.design.feedback(x, self.u_max)
+
+    def _fallback(self, x: np.ndarray, steps: int) -> tuple[np.ndarray, str]:
+        """The last plan's input for now if it still covers now (the candidate solution of
+        Theorem 1's proof), else the saturated local law."""
+        plan = self._plan_u
+        if plan is not None and 0 <= steps < plan.shape[0]:
+            self._plan_u = plan[steps:]
+            return np.clip(plan[steps], -self.u_max, self.u_max), "shifted_plan"
+        self._plan_u = None
+        if not np.all(np.isfinite(x)):
+            return np.zeros(NU), "zero"
+        return self.fallback_input(x), "feedback"
+
+    def _rollout_feedback(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Nominal trajectory (N+1, 7), (N, 4) under the saturated local law K (x - xr)."""
+        self._ro_in[:] = x
+        self._ro_trigger()
+        # CasADi stores matrices column-major: column k is x_k (u_k).
+        return self._ro_x.reshape(-1, NX).copy(), self._ro_u.reshape(-1, NU).copy()
+
+    def _pack(self, xs: np.ndarray, us: np.ndarray, out: np.ndarray) -> None:
+        lay = self.layout
+        stride = NX + NU
+        body = out[: lay.n * stride].reshape(lay.n, stride)
+        body[:, :NX] = xs[: lay.n]
+        body[:, NX:] = us
+        out[lay.x_index(lay.n)] = xs[lay.n]
+        if lay.has_slack:
+            e = xs[lay.n] - X_REF
+            out[lay.slack_index] = max(0.0, float(e @ self.design.P @ e) - self.design.eps**2)
+            if lay.carry:
+                out[-1] = out[lay.slack_index]
+
+    def _unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        lay = self.layout
+        stride = NX + NU
+        body = w[: lay.n * stride].reshape(lay.n, stride)
+        xs = np.vstack([body[:, :NX], w[lay.x_index(lay.n)]])
+        return xs, body[:, NX:].copy()
+
+    def _shift_maps(self) -> tuple[np.ndarray, np.ndarray]:
+        """Index maps of a one-stage shift: ``new_w = w[map_w]``, ``new_lam_g = lam_g[map_g]``.
+
+        Stage k takes stage k+1; the last stage keeps its input and x_N is recomputed by the
+        caller from F(x_N, u_{N-1}); the slack and the end-of-horizon rows stay in place.
+        """
+        lay = self.layout
+        stride = NX + NU
+        n = lay.n
+        map_w = np.arange(lay.nw)
+        map_w[: (n - 1) * stride] = np.arange(stride, n * stride)
+        last = (n - 1) * stride
+        xn = lay.x_index(n)
+        map_w[last : last + NX] = np.arange(xn.start, xn.stop)  # x_{N-1} <- x_N
+        sg = lay.stage_g
+        map_g = np.arange(lay.ng)
+        map_g[: (n - 1) * sg] = np.arange(sg, n * sg)
+        return map_w, map_g
+
+    def _shift_warm_start(self, steps: int) -> None:
+        """Shift the previous solution and multipliers ``steps`` stages earlier."""
+        a, r = self.backend.args, self._warm_src.res
+        map_w, map_g = self._shift_maps_cache
+        x_n = self.layout.x_index(self.layout.n)
+        u_last = self.layout.u_index(self.layout.n - 1)
+        w = r["x"]
+        lam_x = r["lam_x"]
+        lam_g = r["lam_g"]
+        for _ in range(steps):
+            self._f_in[0][:] = w[x_n]
+            self._f_in[1][:] = w[u_last]
+            self._f_trigger()
+            w = w[map_w]
+            w[x_n] = self._f_out
+            lam_x = lam_x[map_w]
+            lam_g = lam_g[map_g]
+        if self.layout.has_slack:
+            e = w[x_n] - X_REF
+            w[self.layout.slack_index] = max(0.0, float(e @ self.design.P @ e) - self.design.eps**2)
+            if self.layout.carry:
+                w[-1] = w[self.layout.slack_index]
+        a["x0"][:] = w
+        a["lam_x0"][:] = lam_x
+        a["lam_g0"][:] = lam_g
+
+    def _cold_start(self, x: np.ndarray) -> None:
+        xs, us = self._rollout_feedback(x)
+        self._pack(xs, us, self.backend.args["x0"])
+        self.backend.args["lam_x0"][:] = 0.0
+        self.backend.args["lam_g0"][:] = 0.0
+
+    def _usable(self, backend: _NlpsolBackend | _OptiBackend) -> bool:
+        """The backend's last result is finite and within bounds and constraints (tolerances)."""
+        # Box [lo, hi] as |v - mid| <= half (infinite sides replaced by a huge half-width);
+        # NaN propagates through max and fails the comparison, so no isfinite pass is needed.
+        w, g = backend.res["x"], backend.res["g"]
+        x0 = backend.args["lbx"][:NX]
+        self._mid_w[:NX] = x0
+        bound = np.max(np.abs(w - self._mid_w) - self._half_w)
+        gap = np.max(np.abs(g - self._mid_g) - self._half_g)
+        return bool(bound <= BOUND_TOL and gap <= GAP_TOL)
+
+    def _terminal_value(self, x_n: np.ndarray) -> float:
+        e = x_n - X_REF
+        return float(e @ self.design.P @ e)
+
+    # ---------------------------------------------------------------- the step
+    def solve(self, x: np.ndarray, t_s: float | None = None) -> SolveResult:
+        """One step of Algorithm 1 from the measured state ``x`` (7,) at time ``t_s`` (s).
+
+        Never raises: on any failure the result carries the fallback input.
+        """
+        t0 = time.perf_counter()
+        try:
+            return self._solve(np.asarray(x, dtype=float).reshape(-1), t_s, t0)
+        except Exception as exc:  # the control loop must keep going, whatever happened
+            log.exception("NMPC solve raised; using the fallback")
+            self._have_warm = False
+            xx = np.asarray(x, dtype=float).reshape(-1)
+            steps = self._steps_since_last(t_s)
+            self._t_prev = t_s
+            if xx.size == NX:
+                u, kind = self._fallback(xx, steps)
+            else:
+                u, kind = np.zeros(NU), "zero"
+            return SolveResult(
+                u=u,
+                x_pred=None,
+                u_pred=None,
+                status=SolveStatus.FAILED,
+                iterations=0,
+                solve_time_s=time.perf_counter() - t0,
+                in_terminal_set=False,
+                hard_terminal_ok=False,
+                used_fallback=True,
+                fallback=kind,
+                message=repr(exc),
+                t_s=t_s,
+            )
+
+    def _steps_since_last(self, t_s: float | None) -> int:
+        """Sampling intervals since the previous call (1 when times are not given)."""
+        if t_s is None or self._t_prev is None:
+            return 1
+        return round((t_s - self._t_prev) / self.config.delta_s)
+
+    def _solve(self, x: np.ndarray, t_s: float | None, t0: float) -> SolveResult:
+        if x.size != NX or not np.all(np.isfinite(x)) or np.max(np.abs(x)) > MAX_STATE:
+            self._have_warm = False
+            steps = self._steps_since_last(t_s)
+            self._t_prev = t_s
+            u, kind = self._fallback(x if x.size == NX else np.full(NX, np.nan), steps)
+            return SolveResult(
+                u=u,
+                x_pred=None,
+                u_pred=None,
+                status=SolveStatus.INVALID_INPUT,
+                iterations=0,
+                solve_time_s=time.perf_counter() - t0,
+                in_terminal_set=False,
+                hard_terminal_ok=False,
+                used_fallback=True,
+                fallback=kind,
+                message="state not finite or not (7,)",
+                t_s=t_s,
+            )
+        inside = self.design.in_terminal_set(x)
+        if inside and self.config.dual_mode:
+            xs, us = self._rollout_feedback(x)
+            self._have_warm = False
+            self._plan_u = None
+            return SolveResult(
+                u=us[0].copy(),
+                x_pred=xs,
+                u_pred=us,
+                status=SolveStatus.DUAL_MODE,
+                iterations=0,
+                solve_time_s=time.perf_counter() - t0,
+                in_terminal_set=True,
+                hard_terminal_ok=self._terminal_value(xs[-1]) <= self.design.eps**2,
+                used_fallback=False,
+                t_s=t_s,
+            )
+        steps = self._steps_since_last(t_s)
+        warm = self._have_warm and 0 <= steps <= self.layout.n
+        guess = self.backend.args
+        if warm:
+            if steps > 0:
+                self._shift_warm_start(steps)
+            else:
+                # Same instant again: the last solution is the best guess as it is.
+                guess["x0"][:] = self._warm_src.res["x"]
+        else:
+            self._cold_start(x)
+        guess["x0"][:NX] = x
+        # Attempts: the primary from the guess, the primary from the local law's rollout (a
+        # stale warm start can stall the SQP where a fresh one converges), then the backup.
+        plan: list[tuple[_NlpsolBackend | _OptiBackend, bool]] = [(self.backend, False)]
+        if warm:
+            plan.append((self.backend, True))
+        if self.backup is not None:
+            plan.append((self.backup, False))
+        iters = 0
+        ok, status_text, usable = False, "", False
+        backend = self.backend
+        # A feasible but unconverged iterate (stalled SQP) is kept only if nothing converges.
+        spare: tuple[np.ndarray, float, str, _NlpsolBackend | _OptiBackend] | None = None
+        for backend, cold in plan:
+            if cold:
+                self._cold_start(x)
+                guess["x0"][:NX] = x
+            a = backend.args
+            if backend is not self.backend:
+                for key in ("x0", "lam_x0", "lam_g0"):
+                    a[key][:] = guess[key]
+            a["lbx"][:NX] = x
+            a["ubx"][:NX] = x
+            ok, status_text, more = backend.run()
+            iters += max(more, 0)
+            usable = self._usable(backend)
+            if usable and (ok or self.config.solver.rti):
+                break
+            if usable and spare is None:
+                spare = (backend.res["x"].copy(), float(backend.res["f"][0]), status_text, backend)
+            usable = False
+        if usable:
+            w = backend.res["x"]
+            cost = float(backend.res["f"][0])
+            self._warm_src = backend
+        elif spare is not None:
+            w, cost, status_text, backend = spare
+            ok, usable = False, True
+        else:
+            w, cost = backend.res["x"], math.nan
+        self._t_prev = t_s
+        if usable:
+            xs, us = self._unpack(w.copy())
+            u = np.clip(us[0], -self.u_max, self.u_max)
+            # An unconverged iterate is no basis for the next warm start.
+            self._have_warm = ok or self.config.solver.rti
+            self._plan_u = us
+            status = SolveStatus.SOLVED if ok else SolveStatus.NOT_CONVERGED
+            return SolveResult(
+                u=u,
+                x_pred=xs,
+                u_pred=us,
+                status=status,
+                iterations=iters,
+                solve_time_s=time.perf_counter() - t0,
+                in_terminal_set=inside,
+                hard_terminal_ok=self._terminal_value(xs[-1]) <= self.design.eps**2 + 1e-9,
+                used_fallback=False,
+                cost=cost,
+                message=status_text,
+                t_s=t_s,
+                solver=backend.label,
+            )
+        self._have_warm = False
+        infeasible = "infeasible" in status_text.lower()
+        u, kind = self._fallback(x, steps)
+        return SolveResult(
+            u=u,
+            x_pred=None,
+            u_pred=None,
+            status=SolveStatus.INFEASIBLE if infeasible else SolveStatus.FAILED,
+            iterations=iters,
+            solve_time_s=time.perf_counter() - t0,
+            in_terminal_set=inside,
+            hard_terminal_ok=False,
+            used_fallback=True,
+            fallback=kind,
+            message=status_text,
+            t_s=t_s,
+        )
+
+
+def with_solver(config: ControlConfig, **changes: Any) -> ControlConfig:
+    """``config`` with some ``solver`` fields replaced (benchmarks and tests)."""
+    return replace(config, solver=replace(config.solver, **changes))

@@ -1,0 +1,551 @@
+"""The companion process: frames and telemetry in, NMPC setpoints out, a supervisor in charge.
+
+Three tasks, all owned and cancelled by :class:`Companion`:
+- frames: newest frame -> vision pipeline (in a worker thread) -> latest feature vector;
+- control: every delta of *autopilot* time -> supervisor step -> its action (servo: features +
+  velocity -> NMPC solve in a worker thread -> setpoint for the link to stream);
+- the link's own tasks (heartbeat, setpoint stream, telemetry).
+Commands (arm, takeoff, OFFBOARD, hold, land) run as tasks too, so a slow ACK never stalls
+the loop, and the supervisor hears back through ``done()`` / ``failed()``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import dataclasses
+import json
+import logging
+import math
+import signal
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from companion.control import design as design_file
+from companion.control.model import X_REF
+from companion.control.nmpc import RobustNMPC, SolveResult
+from companion.control.setpoints import thrust_per_mass
+from companion.flight_log import FlightLog
+from companion.link.config import with_instance
+from companion.link.errors import LinkError
+from companion.link.factory import make_link
+from companion.link.interface import SentSetpoint
+from companion.link.setpoints import Setpoint, hold_velocity
+from companion.profile import Profile
+from companion.servo import (
+    measured_accel_v,
+    predict_features,
+    predict_lagged,
+    setpoint_for,
+    state_vector,
+    yaw_of,
+)
+from companion.supervisor.machine import Action, Observation, State, Supervisor
+from companion.vision.frame import FrameSourceError, FrameTimeoutError
+from companion.vision.pipeline import FeatureResult, VisionPipeline
+from companion.vision.sources import make_frame_source
+from companion.workers import DaemonExecutor
+
+log = logging.getLogger("companion")
+SERVO_STATES = (State.SERVOING, State.CONVERGED)
+POLL_S = 0.002  # wall-clock poll of the autopilot clock between ticks
+
+
+def _offset_port(uri: str, n: int) -> str:
+    """``udp://host:port[?q]`` with the port + n (a SITL instance's video stream)."""
+    head, sep, query = uri.partition("?")
+    base, _, port = head.rpartition(":")
+    return f"{base}:{int(port) + n}{sep}{query}" if port.isdigit() else uri
+
+
+def _percentile(values: list[float], q: float) -> float:
+    return float(np.percentile(values, q)) if values else math.nan
+
+
+@dataclasses.dataclass
+class Stats:
+    frames: int = 0
+    frames_valid: int = 0
+    frames_dropped: int = 0  # gaps in frame numbers
+    rejected: dict[str, int] = dataclasses.field(default_factory=dict)
+    solves: int = 0
+    late_solves: int = 0
+    fallbacks: int = 0
+    solve_ms: list[float] = dataclasses.field(default_factory=list)
+    latency_ms: list[float] = dataclasses.field(default_factory=list)
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "frames": self.frames,
+            "frames_valid": self.frames_valid,
+            "frames_dropped": self.frames_dropped,
+            "rejected": self.rejected,
+            "solves": self.solves,
+            "late_solves": self.late_solves,
+            "fallbacks": self.fallbacks,
+            "solve_ms_median": round(_percentile(self.solve_ms, 50), 4),
+            "solve_ms_p99": round(_percentile(self.solve_ms, 99), 4),
+            "latency_ms_median": round(_percentile(self.latency_ms, 50), 3),
+            "latency_ms_p99": round(_percentile(self.latency_ms, 99), 3),
+        }
+
+
+class Companion:
+    """One run of the companion against one vehicle."""
+
+    def __init__(self, profile: Profile, instance: int = 0, log_dir: Path | None = None) -> None:
+        self.profile = profile
+        self.instance = instance
+        self.log_dir = log_dir
+        link_cfg = with_instance(profile.link, instance)
+        if log_dir is not None:
+            link_cfg = dataclasses.replace(link_cfg, tlog_path=str(log_dir / "companion.tlog"))
+        self.link = make_link(link_cfg, hover_thrust=profile.control.output.hover_thrust)
+        vision = profile.vision
+        if instance and vision.source.kind == "sitl_udp":
+            src = dataclasses.replace(vision.source, port=vision.source.port + instance)
+            vision = dataclasses.replace(vision, source=src)
+        elif instance and (vision.source.uri or "").startswith("udp://"):
+            src = dataclasses.replace(vision.source, uri=_offset_port(vision.source.uri, instance))
+            vision = dataclasses.replace(vision, source=src)
+        self.vision_cfg = vision
+        self.pipeline = VisionPipeline(profile.camera, profile.target, vision, profile.desired)
+        self.link.add_attitude_sink(self.pipeline.history)
+        self.supervisor = Supervisor(profile.supervisor)
+        self.supervisor.on_transition = self._on_transition
+        self.stats = Stats()
+        self.nmpc: RobustNMPC | None = None
+        self._vision_pool = DaemonExecutor("vision")
+        self._solver_pool = DaemonExecutor("nmpc")
+        self._feature: FeatureResult | None = None
+        self._new_feature = False
+        self._feature_event = asyncio.Event()
+        self._last_frame_number: int | None = None
+        self._last_u = np.zeros(4)
+        self._last_result: SolveResult | None = None
+        self._solving: asyncio.Future[SolveResult] | None = None
+        self._last_result_us = 0
+        self._plan_gen = 0
+        self._follower: asyncio.Task[None] | None = None
+        self._solver_failures = 0
+        self._stop = False
+        self._tasks: set[asyncio.Task[Any]] = set()
+        self._pending_latency: int | None = None  # capture time of the features being sent
+        self._last_solved_frame = -1
+        self._last_report_us = -(10**12)
+        self._started = (time.monotonic(), time.process_time())
+        self._servo_mark: tuple[float, float] | None = None  # wall, CPU at the servo's start
+        self.flight_log = FlightLog(log_dir / "flight.csv") if log_dir is not None else None
+
+    # ------------------------------------------------------------------ lifecycle
+    async def run(self) -> int:
+        """Run until the supervisor is done; returns the process exit code."""
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            with contextlib.suppress(NotImplementedError, RuntimeError):
+                loop.add_signal_handler(sig, self.request_stop)
+        try:
+            log.info("building the NMPC (%s)", self.profile.control.solver.method)
+            self.nmpc = await loop.run_in_executor(self._solver_pool, self._build_nmpc)
+            log.info("NMPC ready (compiled: %s)", self.nmpc.compiled)
+            source = make_frame_source(self.vision_cfg, self.profile.camera, self._clock_us)
+            await self.link.connect()
+            self.link.add_setpoint_listener(self._on_setpoint_sent)
+            async with source:
+                self._spawn(self._frames(source), "frames")
+                return await self._control()
+        finally:
+            for task in self._tasks:
+                task.cancel()
+            await asyncio.gather(*self._tasks, return_exceptions=True)
+            await self.link.close()
+            self._vision_pool.shutdown(wait=False, cancel_futures=True)
+            self._solver_pool.shutdown(wait=False, cancel_futures=True)
+            if self.flight_log is not None:
+                self.flight_log.close()
+
+    def request_stop(self) -> None:
+        log.info("stop requested: holding and handing back")
+        self._stop = True
+
+    def _build_nmpc(self) -> RobustNMPC:
+        p = self.profile
+        d = design_file.load(p.control.design_file, p.control, p.desired.height_m)
+        return RobustNMPC(p.control, d, p.desired.height_m, p.desired.yaw_rad)
+
+    def _spawn(self, coro: Any, name: str) -> asyncio.Task[Any]:
+        task = asyncio.create_task(coro, name=name)
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+        return task
+
+    def _clock_us(self) -> int:
+        now = self.link.autopilot_time_us()
+        return int(now) if now is not None else 0
+
+    def _on_transition(self, old: State, new: State, reason: str) -> None:
+        if new in (State.PRIMING, State.TARGET_LOST, State.SOLVER_HOLD, State.LINK_LOST):
+            # The servo pauses: a stale warm start or plan would be worse than a cold start.
+            # The reset is queued on the solver's thread, after any solve still running.
+            if self.nmpc is not None:
+                self._solver_pool.submit(self.nmpc.reset)
+            self._last_result = None
+            self._last_u = np.zeros(4)
+            if self._follower is not None:
+                self._follower.cancel()
+                self._follower = None
+        if new == State.SERVOING and self._servo_mark is None:
+            self._servo_mark = (time.monotonic(), time.process_time())
+        severity = (
+            mavlink.MAV_SEVERITY_WARNING
+            if new
+            in (
+                State.TARGET_LOST,
+                State.LINK_LOST,
+                State.PILOT_TOOK_OVER,
+                State.ABORTING,
+                State.SOLVER_HOLD,
+            )
+            else mavlink.MAV_SEVERITY_INFO
+        )
+        with contextlib.suppress(Exception):
+            self.link.send_statustext(severity, f"IBVS: {reason}"[:50])
+
+    # ------------------------------------------------------------------ frames
+    async def _frames(self, source: Any) -> None:
+        loop = asyncio.get_running_loop()
+        while True:
+            try:
+                frame = await anext(source)
+            except FrameTimeoutError:
+                continue  # no frame for a while: the supervisor sees the age grow
+            except (FrameSourceError, StopAsyncIteration) as exc:
+                log.error("frame source ended: %s", exc)
+                return
+            st = self.stats
+            st.frames += 1
+            if self._last_frame_number is not None and frame.number > self._last_frame_number + 1:
+                st.frames_dropped += frame.number - self._last_frame_number - 1
+            self._last_frame_number = frame.number
+            result = await loop.run_in_executor(self._vision_pool, self.pipeline.process, frame)
+            if result.ok:
+                st.frames_valid += 1
+                self._feature = result
+                self._new_feature = True
+                self._feature_event.set()
+            else:
+                key = str(result.reason)
+                st.rejected[key] = st.rejected.get(key, 0) + 1
+
+    # ------------------------------------------------------------------ control
+    async def _control(self) -> int:
+        """Tick on each new valid frame (at most once per 0.75 delta), and at the latest
+        1.2 delta after the previous tick, in autopilot time: the frame that is solved on is
+        then only milliseconds old, yet the loop never waits long when no frame comes."""
+        delta_us = int(self.profile.control.delta_s * 1e6)
+        last_tick: int | None = None
+        while True:
+            now = self.link.autopilot_time_us()
+            if now is None:
+                await asyncio.sleep(POLL_S)
+                if self._stop:
+                    return 0
+                continue
+            self._feature_event.clear()  # before reading the flag: a later frame re-sets it
+            fresh = self._new_feature and (last_tick is None or now - last_tick >= 0.75 * delta_us)
+            due = last_tick is None or now - last_tick >= 1.2 * delta_us
+            if not (fresh or due or not self.link.healthy()):
+                # Sleep until a frame's features arrive or the deadline, whichever is first.
+                left_s = (last_tick + 1.2 * delta_us - now) / 1e6 / max(self.link.clock.rate, 1e-3)
+                with contextlib.suppress(TimeoutError):
+                    async with asyncio.timeout(min(max(left_s, 1e-3), 0.02)):
+                        await self._feature_event.wait()
+                continue
+            self._new_feature = False
+            last_tick = now
+            action = await self._tick(now)
+            if action == Action.EXIT:
+                self._finish()
+                return self.supervisor.exit_code
+            if not self.link.healthy():
+                await asyncio.sleep(0.05)  # telemetry is stale: tick on the wall clock
+
+    def _observation(self, now_us: int) -> Observation:
+        st = self.link.state
+        feat = self._feature
+        age = None if feat is None else (now_us - feat.capture_time_us) / 1e6
+        in_set = bool(self._last_result is not None and self._last_result.in_terminal_set)
+        return Observation(
+            t_us=now_us,
+            link_healthy=self.link.healthy(),
+            armed=st.armed,
+            in_air=st.in_air,
+            mode=st.mode,
+            feature_age_s=age,
+            in_terminal_set=in_set,
+            solver_failures=self._solver_failures,
+            stop_requested=self._stop,
+        )
+
+    async def _tick(self, now_us: int) -> Action:
+        obs = self._observation(now_us)
+        action = self.supervisor.step(obs)
+        row: dict[str, Any] = {"t": now_us / 1e6, "action": str(action)}
+        if action == Action.SERVO:
+            await self._servo(now_us, row)
+        elif action in (Action.STREAM_HOLD, Action.START_OFFBOARD):
+            self._last_result = None if action == Action.START_OFFBOARD else self._last_result
+            self.link.set_setpoint(self._hold_setpoint())
+            if action == Action.START_OFFBOARD:
+                self._command(self.link.start_offboard(), "start offboard")
+        elif action == Action.STOP_STREAMING:
+            self.link.stop_streaming()
+        elif action == Action.ARM:
+            self._command(self.link.arm(), "arm")
+        elif action == Action.TAKEOFF:
+            self._command(self.link.takeoff(self.profile.supervisor.takeoff_altitude_m), "takeoff")
+        elif action in (Action.HAND_BACK, Action.LAND):
+            self.link.set_setpoint(self._hold_setpoint())
+            self._command(self._hand_back(action == Action.LAND), str(action))
+        self._log_row(row, obs)
+        return action
+
+    def _command(self, coro: Any, what: str) -> None:
+        async def run() -> None:
+            try:
+                await coro
+            except (LinkError, TimeoutError) as exc:
+                t = self.link.autopilot_time_us() or 0
+                log.error("%s failed: %s", what, exc)
+                if self.supervisor.state in (State.ARMING, State.TAKING_OFF):
+                    self.supervisor.failed(t, f"{what} failed: {exc}")
+                elif self.supervisor.state == State.PRIMING:
+                    self.supervisor.retry()  # ask for OFFBOARD again on the next tick
+                else:
+                    self.supervisor.done()
+                return
+            self.supervisor.done()
+
+        self._spawn(run(), what)
+
+    async def _hand_back(self, land: bool) -> None:
+        try:
+            await (self.link.land() if land else self.link.hold())
+        finally:
+            self.link.stop_streaming()
+
+    def _hold_setpoint(self) -> Setpoint:
+        """Zero velocity, whatever the output mode: a level attitude would keep the vehicle
+        drifting at its last velocity, and PX4 switches loops with the setpoint type."""
+        return hold_velocity()
+
+    async def _servo(self, now_us: int, row: dict[str, Any]) -> None:
+        feat = self._feature
+        st = self.link.state
+        assert feat is not None and feat.s is not None and self.nmpc is not None
+        if st.velocity_ned is None or st.attitude is None:
+            self.link.set_setpoint(self._hold_setpoint())
+            return
+        yaw = yaw_of(st.attitude.q)
+        x = state_vector(feat.s, st.velocity_ned, yaw)
+        cfg = self.profile
+        if cfg.servo.predict_latency:
+            z = cfg.desired.height_m
+            x = predict_features(x, self._last_u, (now_us - feat.capture_time_us) / 1e6, z)
+            h_now = measured_accel_v(st.attitude.q, yaw, thrust_per_mass(self._last_u))
+            x = predict_lagged(
+                x, self._last_u, h_now, cfg.servo.actuation_delay_s, cfg.servo.attitude_lag_s, z
+            )
+        result, late = await self._solve(x, now_us)
+        if result is not None:
+            st_ = self.stats
+            st_.solves += 1
+            st_.solve_ms.append(result.solve_time_s * 1e3)
+            if result.used_fallback:
+                st_.fallbacks += 1
+                self._solver_failures += 1
+            else:
+                self._solver_failures = 0
+        if result is None or late:
+            u = self._plan_input(x, now_us)
+        else:
+            u = result.u
+            self._last_result = result
+            self._last_result_us = now_us
+        self._last_u = np.asarray(u, dtype=float)
+        out = cfg.control.output
+        sp = setpoint_for(u, x, yaw, out.mode, cfg.control.delta_s, out.hover_thrust)
+        if feat.frame_number != self._last_solved_frame:  # a fresh frame, not a re-used one
+            self._pending_latency = feat.capture_time_us
+            self._last_solved_frame = feat.frame_number
+        self.link.set_setpoint(sp)
+        self._plan_gen += 1
+        if self._follower is not None:
+            self._follower.cancel()
+            self._follower = None
+        if result is not None and not late and result.u_pred is not None:
+            self._follower = self._spawn(self._follow_plan(result.u_pred, now_us), "plan")
+        if result is not None:
+            self._report(now_us, x, result)
+        row.update(
+            {
+                "s1": x[0],
+                "s2": x[1],
+                "s3": x[2],
+                "s4": x[3],
+                "vx": x[4],
+                "vy": x[5],
+                "vz": x[6],
+                "u1": float(u[0]),
+                "u2": float(u[1]),
+                "u3": float(u[2]),
+                "u4": float(u[3]),
+                "solve_ms": result.solve_time_s * 1e3 if result else math.nan,
+                "status": str(result.status) if result else "busy",
+                "iterations": result.iterations if result else "",
+                "in_terminal_set": int(result.in_terminal_set) if result else "",
+                "fallback": result.fallback if result else "",
+                "late": int(late),
+                "frame": feat.frame_number,
+                "points": ";".join(f"{c:.2f}:{r:.2f}" for c, r in feat.points_px)
+                if feat.points_px is not None
+                else "",
+            }
+        )
+
+    async def _solve(self, x: np.ndarray, now_us: int) -> tuple[SolveResult | None, bool]:
+        """Solve in the worker; (result, late). A solve over its budget is late: the loop goes
+        on without it (its plan still warms the next solve); while it is still running no new
+        solve starts (None) and the caller flies the previous plan."""
+        assert self.nmpc is not None
+        if self._solving is not None and not self._solving.done():
+            self.stats.late_solves += 1
+            return None, True
+        loop = asyncio.get_running_loop()
+        fut = loop.run_in_executor(self._solver_pool, self.nmpc.solve, x, now_us / 1e6)
+        self._solving = fut
+        cfg = self.profile
+        rate = max(self.link.clock.rate, 1e-3)  # autopilot s per local s
+        budget = cfg.servo.late_fraction * cfg.control.delta_s / rate
+        try:
+            async with asyncio.timeout(max(budget, 0.002)):
+                return await asyncio.shield(fut), False
+        except TimeoutError:
+            self.stats.late_solves += 1
+            return None, True
+
+    async def _follow_plan(self, u_pred: np.ndarray, t0_us: int) -> None:
+        """Apply the plan's next inputs on time (t0 + k delta, autopilot clock) until a newer
+        solve replaces it: the NMPC assumed each input is held for exactly delta, and a tick
+        that comes late (a slow frame) must not stretch it."""
+        gen = self._plan_gen
+        delta_us = self.profile.control.delta_s * 1e6
+        out = self.profile.control.output
+        for k in range(1, u_pred.shape[0]):
+            while (now := self.link.autopilot_time_us()) is not None and now < t0_us + k * delta_us:
+                left_s = (t0_us + k * delta_us - now) / 1e6 / max(self.link.clock.rate, 1e-3)
+                await asyncio.sleep(min(max(left_s, 5e-4), 0.01))
+            st = self.link.state
+            if gen != self._plan_gen or self.supervisor.state not in SERVO_STATES:
+                return
+            if st.attitude is None or st.velocity_ned is None or self._feature is None:
+                return
+            yaw = yaw_of(st.attitude.q)
+            x = state_vector(self._feature.s, st.velocity_ned, yaw)
+            u = np.asarray(u_pred[k], dtype=float)
+            self._last_u = u
+            self.link.set_setpoint(
+                setpoint_for(u, x, yaw, out.mode, self.profile.control.delta_s, out.hover_thrust)
+            )
+
+    def _plan_input(self, x: np.ndarray, now_us: int) -> np.ndarray:
+        """The last plan's input for now (its step k = time since it was made / delta), else
+        once the plan is used up the saturated local law K (x - xr)."""
+        last = self._last_result
+        assert self.nmpc is not None
+        if last is not None and last.u_pred is not None:
+            k = max(1, round((now_us - self._last_result_us) / 1e6 / self.profile.control.delta_s))
+            if k < last.u_pred.shape[0]:
+                return np.asarray(last.u_pred[k], dtype=float)
+        return self.nmpc.design.feedback(x, self.nmpc.u_max)
+
+    def _report(self, now_us: int, x: np.ndarray, result: SolveResult) -> None:
+        """NAMED_VALUE_FLOAT for the GCS at ``servo.status_rate_hz`` of autopilot time."""
+        rate = self.profile.servo.status_rate_hz
+        if rate <= 0 or now_us - self._last_report_us < 1e6 / rate or self.nmpc is None:
+            return
+        self._last_report_us = now_us
+        e = x - X_REF
+        values = {
+            "s1": x[0],
+            "s2": x[1],
+            "s3": x[2],
+            "s4": x[3],
+            "xerr_P": math.sqrt(max(float(e @ self.nmpc.design.P @ e), 0.0)),
+            "solve_ms": result.solve_time_s * 1e3,
+        }
+        for name, value in values.items():
+            self.link.send_named_value_float(name, float(value))
+
+    def _on_setpoint_sent(self, sent: SentSetpoint) -> None:
+        if self._pending_latency is not None and sent.autopilot_us is not None:
+            self.stats.latency_ms.append((sent.autopilot_us - self._pending_latency) / 1e3)
+            self._pending_latency = None
+
+    def _log_row(self, row: dict[str, Any], obs: Observation) -> None:
+        if self.flight_log is None:
+            return
+        row["state"] = str(self.supervisor.state)
+        row["feature_age_s"] = obs.feature_age_s if obs.feature_age_s is not None else math.nan
+        att = self.link.state.attitude
+        if att is not None:
+            w, x, y, z = att.q
+            row["roll"] = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+            row["pitch"] = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
+            row["yaw"] = yaw_of(att.q)
+        pos = self.link.state.position_ned
+        if pos is not None:
+            row["x"], row["y"], row["z"] = pos
+        self.flight_log.write(row)
+
+    def _finish(self) -> None:
+        summary = {
+            "event": "companion_done",
+            "state": str(self.supervisor.state),
+            "reason": self.supervisor.reason,
+            "exit_code": self.supervisor.exit_code,
+            "transitions": [
+                {"t": round(t / 1e6, 3), "to": str(new), "why": why}
+                for t, _, new, why in self.supervisor.transitions
+            ],
+        }
+        summary.update(self.stats.summary())
+        wall, cpu = time.monotonic() - self._started[0], time.process_time() - self._started[1]
+        summary.update({"wall_s": round(wall, 3), "cpu_s": round(cpu, 3)})
+        if self._servo_mark is not None:
+            sw = time.monotonic() - self._servo_mark[0]
+            sc = time.process_time() - self._servo_mark[1]
+            summary["servo_cpu_share"] = round(sc / sw, 4) if sw > 0 else None
+        print(json.dumps(summary), flush=True)
+        if self.log_dir is not None:
+            (self.log_dir / "companion_summary.json").write_text(json.dumps(summary, indent=1))
+
+
+async def run_companion(profile: Profile, instance: int, log_dir: Path | None) -> int:
+    """Build and run the companion; its own errors end with a message and exit code 1."""
+    start = time.monotonic()
+    companion = Companion(profile, instance, log_dir)
+    try:
+        return await companion.run()
+    except LinkError as exc:
+        log.error("link: %s", exc)
+        return 1
+    except FrameSourceError as exc:
+        log.error("camera: %s", exc)
+        return 1
+    finally:
+        log.info("companion ran %.1f s", time.monotonic() - start)

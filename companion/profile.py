@@ -1,0 +1,87 @@
+"""A whole companion profile: every section the daemon needs, checked before anything starts.
+
+``load_profile`` reads the YAML once per section loader, validates every section (a bad value
+raises :class:`ProfileError` naming the dotted key) and refuses unknown top-level sections, so a
+typo never silently falls back to a default.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+from companion.control.config import ControlConfig, load_control_profile
+from companion.desired import DesiredConfig
+from companion.link.config import LinkConfig, load_link_config
+from companion.schema import ProfileError, build, non_negative
+from companion.supervisor.config import SupervisorConfig
+from companion.vision.config import CameraModel, TargetModel, VisionConfig, load_vision_profile
+
+SECTIONS = ("camera", "target", "desired", "vision", "control", "link", "supervisor", "servo")
+FOREIGN = ("sitl",)  # the simulator's own section, shared in the SITL profile
+
+
+@dataclass(frozen=True)
+class ServoConfig:
+    """Profile section ``servo``: the control loop around the NMPC.
+
+    ``predict_latency``: propagate s from the frame's capture time to the solve time with the
+    model and the last applied input. ``actuation_delay_s``: also propagate the horizontal
+    state (s1, s2, vx, vy) this far ahead, the horizontal acceleration relaxing from the one
+    the measured attitude gives to the commanded one with time constant ``attitude_lag_s``:
+    a tilt takes the attitude loop that long, so the NMPC plans from where the vehicle will be
+    when its new command acts. ``thrust_delay_s``: (s3, vz) are taken that far ahead (the
+    motors' and the velocity estimate's lag).
+    ``late_fraction``: a solve that takes longer than this fraction of delta (autopilot time)
+    is late; the previous plan's next input is used.
+    ``status_rate_hz``: NAMED_VALUE_FLOAT / log rate to the GCS.
+    """
+
+    predict_latency: bool = True
+    actuation_delay_s: float = field(default=0.0, metadata=non_negative())
+    attitude_lag_s: float = field(default=0.06, metadata=non_negative())
+    thrust_delay_s: float = field(default=0.0, metadata=non_negative())
+    late_fraction: float = field(default=0.5, metadata=non_negative())
+    status_rate_hz: float = field(default=2.0, metadata=non_negative())
+
+
+@dataclass(frozen=True)
+class Profile:
+    path: Path
+    camera: CameraModel
+    target: TargetModel
+    desired: DesiredConfig
+    vision: VisionConfig
+    control: ControlConfig
+    link: LinkConfig
+    supervisor: SupervisorConfig
+    servo: ServoConfig
+
+
+def load_profile(path: str | Path) -> Profile:
+    """Load and check a companion profile; raise ProfileError naming the bad key."""
+    path = Path(path)
+    try:
+        doc = yaml.safe_load(path.read_text())
+    except OSError as exc:
+        raise ProfileError("<file>", f"cannot read {path}: {exc.strerror}") from None
+    except yaml.YAMLError as exc:
+        raise ProfileError("<file>", f"{path} is not valid YAML: {exc}") from None
+    if not isinstance(doc, dict):
+        raise ProfileError("<root>", f"{path} must hold a mapping of sections")
+    unknown = sorted(set(map(str, doc)) - set(SECTIONS) - set(FOREIGN))
+    if unknown:
+        raise ProfileError(unknown[0], f"unknown section (expected: {', '.join(SECTIONS)})")
+    camera, target, vision, desired = load_vision_profile(path)
+    control, _ = load_control_profile(path)
+    link = load_link_config(path)
+    supervisor = build(SupervisorConfig, doc.get("supervisor"), "supervisor")
+    servo = build(ServoConfig, doc.get("servo"), "servo")
+    if not Path(control.design_file).is_file():
+        raise ProfileError(
+            "control.design_file",
+            f"{control.design_file} does not exist (run `companion design --profile {path}`)",
+        )
+    return Profile(path, camera, target, desired, vision, control, link, supervisor, servo)

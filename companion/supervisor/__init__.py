@@ -1,0 +1,1 @@
+"""The supervisor: an explicit state machine that decides what the companion does next."""

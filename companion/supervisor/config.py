@@ -1,0 +1,31 @@
+"""Profile section ``supervisor``: when the companion may act, and its failsafe timings."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+from companion.schema import non_negative, positive
+
+
+@dataclass(frozen=True)
+class SupervisorConfig:
+    """Times are seconds of autopilot time (the companion never uses its own clock for them).
+
+    ``auto``: the companion may arm, take off and switch to OFFBOARD by itself (SITL profile);
+    without it, it waits for the pilot to arm and take off and for a start command.
+    """
+
+    auto: bool = False
+    takeoff_altitude_m: float = field(default=3.0, metadata=positive())
+    prime_s: float = field(default=1.0, metadata=positive())  # setpoints before OFFBOARD
+    t_lost_s: float = field(default=0.5, metadata=positive())  # no valid frame -> hold
+    t_abort_s: float = field(default=5.0, metadata=positive())  # lost that long -> abort
+    abort_action: Literal["hold", "land"] = "hold"
+    resume_after_link_loss: bool = True
+    max_solver_failures: int = field(default=3, metadata=positive())
+    converged_dwell_s: float = field(default=1.0, metadata=non_negative())
+    on_converged: Literal["hold", "land", "continue"] = "hold"
+    # After the final action, stay connected this long (for logs), then exit.
+    linger_s: float = field(default=1.0, metadata=non_negative())
+    step_timeout_s: float = field(default=30.0, metadata=positive())  # arm/takeoff/mode waits

@@ -1,0 +1,318 @@
+"""The supervisor's state machine, as a pure function of what the companion observes.
+
+``Supervisor.step(obs)`` returns the :class:`Action` to carry out now; the daemon performs it
+(commands are asynchronous) and reports back with :meth:`Supervisor.done` or
+:meth:`Supervisor.failed`. Every transition is logged with its reason. Times are autopilot
+microseconds, so the machine behaves the same against a SITL running 10x faster than real time.
+
+States (see :class:`State`): CONNECTING -> WAITING -> [ARMING -> TAKING_OFF] -> PRIMING ->
+SERVOING <-> TARGET_LOST / SOLVER_HOLD -> CONVERGED -> FINISHING -> DONE, and the exits:
+LINK_LOST (telemetry stale: stop commanding), PILOT_TOOK_OVER (someone left OFFBOARD: stop
+at once, never take it back), ABORTING (target lost too long), STOPPING (SIGINT/SIGTERM).
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+from dataclasses import dataclass
+
+from companion.link.modes import FlightMode
+from companion.supervisor.config import SupervisorConfig
+
+log = logging.getLogger("companion.supervisor")
+
+
+class State(enum.StrEnum):
+    CONNECTING = "connecting"
+    WAITING = "waiting"
+    ARMING = "arming"
+    TAKING_OFF = "taking_off"
+    PRIMING = "priming"
+    SERVOING = "servoing"
+    TARGET_LOST = "target_lost"
+    SOLVER_HOLD = "solver_hold"
+    CONVERGED = "converged"
+    FINISHING = "finishing"
+    ABORTING = "aborting"
+    LINK_LOST = "link_lost"
+    PILOT_TOOK_OVER = "pilot_took_over"
+    STOPPING = "stopping"
+    DONE = "done"
+
+
+class Action(enum.StrEnum):
+    """What the daemon must do this tick."""
+
+    NONE = "none"  # nothing to send (not commanding)
+    ARM = "arm"
+    TAKEOFF = "takeoff"
+    STREAM_HOLD = "stream_hold"  # stream the hold setpoint (zero velocity / level attitude)
+    START_OFFBOARD = "start_offboard"  # keep streaming hold and request OFFBOARD
+    SERVO = "servo"  # stream the NMPC's setpoint
+    STOP_STREAMING = "stop_streaming"  # stop sending setpoints at once
+    HAND_BACK = "hand_back"  # stop streaming, ask the autopilot to hold position
+    LAND = "land"  # stop streaming, ask the autopilot to land
+    EXIT = "exit"
+
+
+# States in which the companion streams setpoints with OFFBOARD active.
+COMMANDING = frozenset(
+    {State.SERVOING, State.TARGET_LOST, State.SOLVER_HOLD, State.CONVERGED, State.STOPPING}
+)
+
+
+@dataclass(frozen=True)
+class Observation:
+    """One tick's view: autopilot time ``t_us``; ``feature_age_s`` since the last valid
+    feature vector (None if never); ``solver_failures`` consecutive failed solves."""
+
+    t_us: int
+    link_healthy: bool
+    armed: bool
+    in_air: bool
+    mode: FlightMode
+    feature_age_s: float | None
+    in_terminal_set: bool
+    solver_failures: int
+    stop_requested: bool = False
+
+
+class Supervisor:
+    """Holds the state and the timers; ``step`` is called once per control tick."""
+
+    def __init__(self, cfg: SupervisorConfig) -> None:
+        self.cfg = cfg
+        self.state = State.CONNECTING
+        self.reason = "starting"
+        self.exit_code = 0
+        self._entered_us: int | None = None
+        self._pending = False  # an asynchronous command is in flight
+        self._converged_since_us: int | None = None
+        self._lost_since_us: int | None = None
+        self._stale_since_us: int | None = None
+        self._arm_done = False
+        self._takeoff_done = False
+        self._final_done = False
+        self._offboard_asked = False
+        self._servo_ok_us: int | None = None  # last tick spent servoing (not holding)
+        self.transitions: list[tuple[int, State, State, str]] = []
+        self.on_transition = None  # callable(old, new, reason), e.g. STATUSTEXT to the GCS
+
+    # ------------------------------------------------------------------ bookkeeping
+    def _go(self, t_us: int, new: State, reason: str) -> None:
+        old = self.state
+        if new == old:
+            return
+        self.state = new
+        self.reason = reason
+        if new == State.PRIMING:
+            self._offboard_asked = False
+            self._servo_ok_us = None
+        self._entered_us = t_us
+        self._pending = False
+        self.transitions.append((t_us, old, new, reason))
+        log.info("supervisor: %s -> %s (%s)", old, new, reason)
+        if self.on_transition is not None:
+            self.on_transition(old, new, reason)
+
+    def _in_state_s(self, t_us: int) -> float:
+        return 0.0 if self._entered_us is None else (t_us - self._entered_us) / 1e6
+
+    def done(self) -> None:
+        """The asynchronous action of the current state succeeded."""
+        self._pending = False
+        if self.state == State.ARMING:
+            self._arm_done = True
+        elif self.state == State.TAKING_OFF:
+            self._takeoff_done = True
+        elif self.state in (State.FINISHING, State.ABORTING, State.LINK_LOST, State.STOPPING):
+            self._final_done = True
+
+    def retry(self) -> None:
+        """The asynchronous action failed but may be tried again (OFFBOARD refused once)."""
+        self._pending = False
+
+    def failed(self, t_us: int, why: str) -> None:
+        """The asynchronous action failed: give up cleanly (exit non-zero) without commanding."""
+        self._pending = False
+        self.exit_code = 1
+        self._go(t_us, State.DONE, why)
+
+    # ------------------------------------------------------------------ the machine
+    def step(self, obs: Observation) -> Action:
+        """Advance on ``obs``; return what to do now."""
+        t = obs.t_us
+        s = self.state
+        cfg = self.cfg
+
+        if s == State.DONE:
+            return Action.EXIT if self._in_state_s(t) >= cfg.linger_s else Action.NONE
+
+        if obs.stop_requested and s not in (State.STOPPING, State.DONE):
+            if s in COMMANDING or s == State.PRIMING:
+                self._go(t, State.STOPPING, "stop requested: holding and handing back")
+            else:
+                self._go(t, State.DONE, "stop requested")
+                return Action.STOP_STREAMING
+            s = self.state
+
+        # Telemetry stale: stop commanding (the autopilot's offboard-loss failsafe takes over).
+        quiet = (State.CONNECTING, State.LINK_LOST, State.DONE, State.STOPPING)
+        if s not in quiet and not obs.link_healthy:
+            self._go(t, State.LINK_LOST, "telemetry stale: stopped commanding")
+            return Action.STOP_STREAMING
+
+        # Someone else took the vehicle out of OFFBOARD while we were commanding.
+        if s in COMMANDING and s != State.STOPPING and obs.mode != FlightMode.OFFBOARD:
+            self._go(t, State.PILOT_TOOK_OVER, f"vehicle left OFFBOARD ({obs.mode.value})")
+            return Action.STOP_STREAMING
+
+        if s == State.CONNECTING:
+            if obs.link_healthy:
+                self._go(t, State.WAITING, "telemetry healthy")
+            return Action.NONE
+
+        if s == State.WAITING:
+            if obs.armed and obs.in_air:
+                if cfg.auto:
+                    self._go(t, State.PRIMING, "vehicle flying: priming setpoints")
+                    return Action.STREAM_HOLD
+                return Action.NONE
+            if not obs.armed and not obs.in_air and cfg.auto:
+                self._arm_done = False
+                self._go(t, State.ARMING, "on the ground, profile allows arming")
+                self._pending = True
+                return Action.ARM
+            return Action.NONE
+
+        if s == State.ARMING:
+            if self._arm_done and obs.armed:
+                self._takeoff_done = False
+                self._go(t, State.TAKING_OFF, f"armed: taking off to {cfg.takeoff_altitude_m} m")
+                self._pending = True
+                return Action.TAKEOFF
+            return self._timeout(obs, "arming")
+
+        if s == State.TAKING_OFF:
+            if self._takeoff_done and obs.in_air and obs.mode == FlightMode.HOLD:
+                self._go(t, State.PRIMING, "takeoff complete: priming setpoints")
+                return Action.STREAM_HOLD
+            return self._timeout(obs, "takeoff")
+
+        if s == State.PRIMING:
+            # Only an OFFBOARD we asked for counts: after a link loss the last HEARTBEAT may
+            # still say OFFBOARD although the failsafe has long switched the vehicle to hold.
+            if obs.mode == FlightMode.OFFBOARD and self._offboard_asked:
+                self._lost_since_us = None
+                self._go(t, State.SERVOING, "OFFBOARD active")
+                return Action.SERVO if self._have_target(obs) else Action.STREAM_HOLD
+            if self._in_state_s(t) >= cfg.prime_s and not self._pending:
+                self._pending = True
+                self._offboard_asked = True
+                return Action.START_OFFBOARD
+            if self._in_state_s(t) > cfg.prime_s + cfg.step_timeout_s:
+                self._go(t, State.DONE, "OFFBOARD was never granted")
+                self.exit_code = 1
+                return Action.STOP_STREAMING
+            return Action.STREAM_HOLD
+
+        if s in (State.SERVOING, State.TARGET_LOST, State.SOLVER_HOLD, State.CONVERGED):
+            return self._servo(obs)
+
+        if s == State.STOPPING:
+            if self._final_done or self._in_state_s(t) > cfg.step_timeout_s:
+                self._go(t, State.DONE, "handed back after stop request")
+                return Action.NONE
+            if not self._pending:
+                self._final_done = False
+                self._pending = True
+                return Action.HAND_BACK
+            return Action.NONE
+
+        if s == State.LINK_LOST:
+            if obs.link_healthy:
+                if (
+                    cfg.resume_after_link_loss
+                    and obs.armed
+                    and obs.in_air
+                    and obs.mode in (FlightMode.HOLD, FlightMode.OFFBOARD, FlightMode.POSITION)
+                ):
+                    self._go(t, State.PRIMING, "telemetry back: priming to resume")
+                    return Action.STREAM_HOLD
+                self._go(
+                    t, State.DONE, f"telemetry back, vehicle in {obs.mode.value}: not resuming"
+                )
+            return Action.NONE
+
+        if s == State.PILOT_TOOK_OVER:
+            self._go(t, State.DONE, "control stays with the pilot until an explicit restart")
+            return Action.NONE
+
+        if s in (State.FINISHING, State.ABORTING):
+            if self._final_done or self._in_state_s(t) > cfg.step_timeout_s:
+                self._go(t, State.DONE, f"{s.value} complete")
+            return Action.NONE
+
+        return Action.NONE
+
+    def _timeout(self, obs: Observation, what: str) -> Action:
+        if self._in_state_s(obs.t_us) > self.cfg.step_timeout_s:
+            self.failed(obs.t_us, f"{what} did not complete in {self.cfg.step_timeout_s} s")
+            return Action.STOP_STREAMING
+        return Action.NONE
+
+    def _have_target(self, obs: Observation) -> bool:
+        return obs.feature_age_s is not None and obs.feature_age_s <= self.cfg.t_lost_s
+
+    def _servo(self, obs: Observation) -> Action:
+        t, cfg, s = obs.t_us, self.cfg, self.state
+        if s == State.SERVOING or self._servo_ok_us is None:
+            self._servo_ok_us = t
+        # Holding (target lost or solver failing, in any alternation) for t_abort_s: abort.
+        stalled = (t - self._servo_ok_us) / 1e6 >= cfg.t_abort_s
+        if not self._have_target(obs):
+            if s != State.TARGET_LOST:
+                self._lost_since_us = t
+                self._converged_since_us = None
+                self._go(t, State.TARGET_LOST, "target lost: holding")
+            elif stalled or (t - (self._lost_since_us or t)) / 1e6 >= cfg.t_abort_s:
+                action = Action.LAND if cfg.abort_action == "land" else Action.HAND_BACK
+                self._final_done = False
+                self._go(t, State.ABORTING, f"target lost for {cfg.t_abort_s} s: {action.value}")
+                self._pending = True
+                return action
+            return Action.STREAM_HOLD
+        if obs.solver_failures > cfg.max_solver_failures:
+            self._converged_since_us = None
+            self._go(t, State.SOLVER_HOLD, f"{obs.solver_failures} solver failures: holding")
+            if stalled:
+                action = Action.LAND if cfg.abort_action == "land" else Action.HAND_BACK
+                self._final_done = False
+                self._go(t, State.ABORTING, f"no good solve for {cfg.t_abort_s} s: {action.value}")
+                self._pending = True
+                return action
+            return Action.STREAM_HOLD
+        if s in (State.TARGET_LOST, State.SOLVER_HOLD):
+            self._go(
+                t, State.SERVOING, "target reacquired" if s == State.TARGET_LOST else "solver ok"
+            )
+        if obs.in_terminal_set:
+            if self._converged_since_us is None:
+                self._converged_since_us = t
+            if (t - self._converged_since_us) / 1e6 >= cfg.converged_dwell_s:
+                if self.state != State.CONVERGED:
+                    self._go(
+                        t, State.CONVERGED, f"inside the terminal set for {cfg.converged_dwell_s} s"
+                    )
+                if cfg.on_converged != "continue":
+                    action = Action.LAND if cfg.on_converged == "land" else Action.HAND_BACK
+                    self._final_done = False
+                    self._go(t, State.FINISHING, f"converged: {action.value}")
+                    self._pending = True
+                    return action
+        else:
+            self._converged_since_us = None
+            if self.state == State.CONVERGED:
+                self._go(t, State.SERVOING, "left the terminal set")
+        return Action.SERVO

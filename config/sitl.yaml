@@ -1,0 +1,165 @@
+# SITL profile: the paper's simulation (SPEC.md section 6) flown against the bundled SITL.
+# `sitl --profile config/sitl.yaml` reads only the `sitl:` section (the world);
+# `companion run --profile config/sitl.yaml` reads everything else (the companion's belief).
+# YAML anchors keep the camera and target the same on both sides, as a calibrated rig would.
+
+camera: &camera
+  focal_length_m: 2.8e-3        # lambda
+  pixel_size_m: 1.4e-6          # square pixels: 2000 px focal length at full resolution
+  sensor_px: [2592, 1944]
+  binning: 4                    # streamed frames are 648x486, focal length 500 px
+
+target: &target
+  points_m: [[0.25, 0.2, 0.0], [-0.25, 0.2, 0.0], [-0.25, -0.2, 0.0], [0.25, -0.2, 0.0]]
+  disc_radius_m: 0.03
+
+sitl:
+  vehicle:
+    mass_kg: 1.2
+    inertia_kg_m2: [0.013, 0.013, 0.023]
+    physics_rate_hz: 250
+  disturbance:
+    type: none
+  camera:
+    <<: *camera
+    frame_rate_hz: 10
+    noise_std: 2.0
+    frame_port: 5600
+  target:
+    <<: *target
+  params:
+    COM_OF_LOSS_T: 1.0
+    COM_OBL_RC_ACT: 5          # offboard loss -> Hold (AUTO_LOITER)
+    MIS_TAKEOFF_ALT: 3.0
+    MPC_XY_VEL_MAX: 12.0
+    MPC_Z_VEL_MAX_UP: 3.0
+    MPC_Z_VEL_MAX_DN: 1.5
+  scenarios:
+    ground:                    # landed and disarmed at the origin, for takeoff tests
+      position_m: [0.0, 0.0, 0.0]
+      yaw_rad: 0.0
+      airborne: false
+    paper:                     # hovering at rest where the paper's printed s(0) is seen
+      position_m: [-1.0, -0.6, -3.0]
+      yaw_rad: -0.174
+      airborne: true
+      disturbance:
+        type: bounded_random
+        w_bar: 0.015
+        process: piecewise_constant
+        hold_s: 0.5
+        seed: 7
+    desired:                   # hovering at rest at the desired pose, for `companion teach`
+      position_m: [0.0, 0.0, -1.0]
+      yaw_rad: 0.0
+      airborne: true
+
+# ---------------------------------------------------------------- companion sections
+desired:
+  height_m: 1.0                # z*: the paper's desired pose (0, 0, -1), yaw 0
+  yaw_rad: 0.0
+  a_star_m2: null              # computed from the target geometry (3.2144e-6 m^2)
+
+vision:                        # pixel sizes below are in streamed (binned) pixels
+  source:
+    kind: sitl_udp             # or `video` with `uri:` (device "0", /dev/video0, rtsp://..., file)
+    host: 127.0.0.1
+    port: 5600                 # the SITL's camera.frame_port
+    timeout_s: 1.0
+  detector:
+    polarity: bright           # white discs on darker ground
+    threshold: null            # automatic: halfway between the region's median and peak
+    min_area_px: 12            # a 0.03 m disc is 44 px at 4 m, 707 px at 1 m (binned by 4)
+    max_area_px: 5000
+    max_area_ratio: 3.0
+    min_fill: 0.5
+  roi:
+    enabled: true
+    margin_px: 10
+    radius_scale: 2.0
+  attitude:
+    history_s: 2.0
+    max_extrapolation_s: 0.05
+
+# ---------------------------------------------------------------- control (robust NMPC)
+control:
+  design_file: design/sitl.json   # written by `companion design --profile config/sitl.yaml`
+  horizon_s: 0.4                  # T
+  delta_s: 0.1                    # sampling interval delta
+  substeps: 2                     # RK4 sub-steps per interval in the prediction
+  w_bar: 0.015                    # disturbance bound (2-norm)
+  weights:
+    q_diag: [100, 100, 100, 100, 100, 100, 100]
+    r_diag: [50, 50, 50, 50]
+  bounds:                         # the paper's xmax and umax (0.3 read as the yaw-rate bound)
+    s_max: [1.0, 1.0, 4.0, 3.14]
+    # 0.05 below the paper's 0.5: the SITL's attitude loop lags (about 0.1 s) where the model's
+    # acceleration is instant; the flight is judged against 0.5 in the truth log.
+    v_max: [0.45, 0.45, 0.45]
+    h_max: [2.0, 2.0, 2.0]
+    yaw_rate_max: 0.3
+  terminal:
+    mode: penalty                 # Omega(eps) as an exact penalty (hard: infeasible from s(0))
+    penalty_weight: 1000.0
+  dual_mode: true
+  solver:
+    method: sqpmethod             # exact-Hessian SQP, compiled; `ipopt` = the reference
+    qpsol: qpoases                # qrqp is faster without visibility but fails with it
+    jit: true
+    max_iter: 15                  # bounded SQP iterations: a late solve is worse than a rougher one
+  visibility:                     # keep the target in the *real* image (camera:, target: above)
+    enabled: true
+    margin_px: 40                 # full-resolution px (10 px of the 648x486 stream)
+  design:
+    kappa_fraction: 0.1
+    lipschitz_samples: 20000
+    lipschitz_margin: 1.05
+  output:
+    mode: attitude
+    hover_thrust: 0.5
+
+link:                             # companion <-> autopilot (companion/link); --instance N adds N
+  url: udpin://0.0.0.0:14540      # PX4's API link sends here; udpout://127.0.0.1:14580 also works
+  target_system: 1
+  target_component: 1
+  own_component: 191              # MAV_COMP_ID_ONBOARD_COMPUTER; own_system null = the vehicle's
+  autopilot: px4
+  backend: pymavlink              # or mavsdk (MAVSDK 4: cannot sign, re-sends setpoints itself)
+  watchdog_s: 0.3                 # mavsdk: a setpoint not renewed this long (autopilot s) -> hold
+  setpoint_rate_hz: 20.0          # rates are Hz of the autopilot's clock
+  heartbeat_rate_hz: 1.0
+  timesync_rate_hz: 1.0
+  command_timeout_s: 1.0          # timeouts are local (wall) seconds
+  command_retries: 3
+  connect_timeout_s: 10.0
+  mode_timeout_s: 3.0
+  telemetry_stale_s: 0.5
+  offboard_prime_s: 0.5           # setpoints streamed this long before asking for OFFBOARD
+  stream_rates_hz:
+    ATTITUDE_QUATERNION: 50.0
+    LOCAL_POSITION_NED: 50.0        # the velocity the NMPC starts from: as fresh as it gets
+    EXTENDED_SYS_STATE: 5.0
+    HOME_POSITION: 0.5
+  signing_key_file: null          # MAVLink 2 signing key file (hex, raw or passphrase)
+  tlog_path: null                 # e.g. logs/companion.tlog
+
+supervisor:                       # times are seconds of the autopilot's clock
+  auto: true                      # SITL: the companion may arm, take off and enter OFFBOARD
+  takeoff_altitude_m: 3.0         # search height when starting from the ground
+  prime_s: 1.0                    # hold setpoints streamed before asking for OFFBOARD
+  t_lost_s: 0.5                   # no valid frame for this long: hold (zero velocity / level)
+  t_abort_s: 5.0                  # lost this long: abort_action
+  abort_action: hold              # hold = hand back in AUTO_LOITER; land
+  resume_after_link_loss: true
+  max_solver_failures: 3          # consecutive fallbacks before holding
+  converged_dwell_s: 1.0          # inside Omega(eps) this long = converged
+  on_converged: hold              # hold (hand back), land, or continue servoing
+  linger_s: 1.0
+
+servo:
+  predict_latency: true           # propagate s from capture time to solve time
+  actuation_delay_s: 0.1          # ... and (s1, s2, vx, vy) over the attitude loop's lag,
+  attitude_lag_s: 0.05            # the tilt relaxing to the new command with this constant,
+  thrust_delay_s: 0.05            # and (s3, vz) over the motors' and the estimate's lag
+  late_fraction: 0.5              # a solve slower than this fraction of delta is late
+  status_rate_hz: 2.0

@@ -1,0 +1,184 @@
+"""Robust NMPC in closed loop on the numpy model (no SITL), fallback and failure paths."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from companion.control import closed_loop as cl
+from companion.control.closed_loop import PAPER_S0 as S0
+from companion.control.model import NU, X_REF
+from companion.control.nmpc import RobustNMPC, SolveStatus, with_solver
+
+STEPS = 70  # 7 s: the paper's start converges in about 5 s
+U_TOL = 1e-9
+
+
+def _p_norm(design, x):
+    e = x - X_REF
+    return float(np.sqrt(e @ design.P @ e))
+
+
+def test_first_solve_returns_everything(paper_nmpc) -> None:
+    paper_nmpc.reset()
+    res = paper_nmpc.solve(S0, t_s=0.0)
+    n = paper_nmpc.layout.n
+    assert res.status == SolveStatus.SOLVED and not res.used_fallback
+    assert res.u.shape == (NU,) and res.x_pred.shape == (n + 1, 7) and res.u_pred.shape == (n, 4)
+    np.testing.assert_allclose(res.x_pred[0], S0)
+    assert res.iterations > 0 and 0 < res.solve_time_s < 1.0
+    # The terminal set cannot be reached from s(0) in T = 0.4 s (SPEC.md section 5).
+    assert not res.in_terminal_set and not res.hard_terminal_ok
+
+
+def test_nominal_closed_loop_reaches_the_ultimate_bound(paper_nmpc, paper_config, design) -> None:
+    paper_nmpc.reset()
+    run = cl.simulate(
+        paper_nmpc.solve,
+        S0,
+        steps=STEPS,
+        delta_s=paper_config.delta_s,
+        z_star=1.0,
+        x_max=paper_config.bounds.x_max,
+    )
+    assert _p_norm(design, run.x[0]) > 10 * design.eps_bar
+    assert _p_norm(design, run.x[-1]) <= design.eps_bar
+    assert run.max_x_excess <= 0
+    assert not run.used_fallback.any()
+    assert SolveStatus.DUAL_MODE in run.statuses  # Algorithm 1 switched to u = K x^
+
+
+@pytest.mark.parametrize("kind", ["random", "adversarial"])
+def test_disturbed_closed_loop_stays_in_x_and_u(paper_nmpc, paper_config, design, kind) -> None:
+    u_max = paper_config.bounds.u_max
+    x_max = paper_config.bounds.x_max
+    scale = np.sqrt(np.diag(np.linalg.inv(design.P)))
+    worst_x, worst_u, finals = -np.inf, -np.inf, []
+    for seed in range(20):
+        if kind == "random":
+            dist = cl.random_ball(paper_config.w_bar, seed, hold_s=0.05)
+        else:
+            dist = cl.adversarial(paper_config.w_bar, x_max, scale, seed=seed)
+        paper_nmpc.reset()
+        run = cl.simulate(
+            paper_nmpc.solve,
+            S0,
+            steps=STEPS,
+            delta_s=paper_config.delta_s,
+            z_star=1.0,
+            x_max=x_max,
+            disturbance=dist,
+        )
+        worst_x = max(worst_x, run.max_x_excess)
+        worst_u = max(worst_u, float(np.max(np.abs(run.u) - u_max)))
+        finals.append(_p_norm(design, run.x[-1]))
+    assert worst_x <= 0, f"true state left X by {worst_x}"
+    assert worst_u <= U_TOL, f"input left U by {worst_u}"
+    # Theorem 2's set, reached in finite time despite the disturbance.
+    assert max(finals) <= design.eps_bar
+
+
+def test_fallback_engages_on_an_infeasible_problem_and_the_loop_goes_on(
+    paper_config, design
+) -> None:
+    # The hard terminal constraint is infeasible from s(0) at T = 0.4 s (SPEC.md section 5).
+    hard = dataclasses.replace(
+        paper_config, terminal=dataclasses.replace(paper_config.terminal, mode="hard")
+    )
+    nmpc = RobustNMPC(hard, design)
+    run = cl.simulate(
+        nmpc.solve, S0, steps=5, delta_s=hard.delta_s, z_star=1.0, x_max=hard.bounds.x_max
+    )
+    assert run.used_fallback.all()
+    assert set(run.statuses) <= {SolveStatus.INFEASIBLE, SolveStatus.FAILED}
+    assert np.all(np.abs(run.u) <= hard.bounds.u_max + U_TOL)
+    # With no previous plan the fallback is K (x - xr) saturated to U.
+    res = nmpc.solve(S0)
+    np.testing.assert_allclose(res.u, design.feedback(S0, hard.bounds.u_max))
+    assert res.fallback == "feedback"
+
+
+def test_failure_after_a_plan_applies_the_plans_next_input(paper_config, design) -> None:
+    nmpc = RobustNMPC(paper_config, design)
+    first = nmpc.solve(S0, t_s=0.0)
+    nmpc._plan_u = first.u_pred  # a plan from a good solve, then the solver raises
+    nmpc._t_prev = 0.0
+    nmpc.backend.args["lbg"][0] = 1.0  # lbg > ubg: CasADi refuses the problem
+    res = nmpc.solve(first.x_pred[1], t_s=0.1)
+    assert res.used_fallback and res.fallback == "shifted_plan"
+    np.testing.assert_allclose(res.u, first.u_pred[1])
+    # The plan keeps covering later failures until it runs out, then K x^ takes over.
+    res = nmpc.solve(first.x_pred[2], t_s=0.2)
+    np.testing.assert_allclose(res.u, first.u_pred[2])
+    nmpc.solve(first.x_pred[3], t_s=0.3)
+    res = nmpc.solve(first.x_pred[4], t_s=0.4)
+    assert res.fallback == "feedback"
+
+
+@pytest.mark.parametrize("bad", [np.full(7, np.nan), np.zeros(6), np.array([1e300] * 7)])
+def test_bad_input_never_raises(paper_nmpc, bad) -> None:
+    res = paper_nmpc.solve(bad)
+    assert res.used_fallback
+    assert res.u.shape == (NU,) and np.all(np.isfinite(res.u))
+
+
+def test_dual_mode_inside_omega_applies_the_local_law(paper_nmpc, design, paper_config) -> None:
+    x = X_REF.copy()
+    x[0] = 0.01
+    assert design.in_terminal_set(x)
+    res = paper_nmpc.solve(x)
+    assert res.status == SolveStatus.DUAL_MODE and res.iterations == 0
+    np.testing.assert_allclose(res.u, design.K @ (x - X_REF))
+    assert res.x_pred.shape == (paper_config.n_steps + 1, 7)
+
+
+def test_dual_mode_off_solves_inside_omega(paper_config, design) -> None:
+    cfg = dataclasses.replace(paper_config, dual_mode=False)
+    nmpc = RobustNMPC(cfg, design)
+    x = X_REF.copy()
+    x[0] = 0.01
+    res = nmpc.solve(x)
+    assert res.status == SolveStatus.SOLVED and res.in_terminal_set and res.hard_terminal_ok
+
+
+def test_warm_start_is_the_shifted_previous_solution(paper_nmpc) -> None:
+    paper_nmpc.reset()
+    first = paper_nmpc.solve(S0, t_s=0.0)
+    paper_nmpc._shift_warm_start(1)
+    xs, us = paper_nmpc._unpack(paper_nmpc.backend.args["x0"])
+    np.testing.assert_allclose(xs[:-1], first.x_pred[1:])
+    np.testing.assert_allclose(us[:-1], first.u_pred[1:])
+
+    # Over a closed loop, warm starts need fewer iterations than cold starts, same inputs.
+    def cold(x, t):
+        paper_nmpc.reset()
+        return paper_nmpc.solve(x, t)
+
+    kw = {"steps": 40, "delta_s": 0.1, "z_star": 1.0, "x_max": paper_nmpc.config.bounds.x_max}
+    paper_nmpc.reset()
+    warm_run = cl.simulate(paper_nmpc.solve, S0, **kw)
+    cold_run = cl.simulate(cold, S0, **kw)
+    np.testing.assert_allclose(warm_run.u, cold_run.u, atol=1e-5)
+    assert warm_run.iterations.mean() < 0.8 * cold_run.iterations.mean()
+
+
+def test_ipopt_reference_gives_the_same_input(paper_config, design, paper_nmpc) -> None:
+    ref = RobustNMPC(with_solver(paper_config, method="ipopt"), design)
+    rng = np.random.default_rng(5)
+    paper_nmpc.reset()
+    for _ in range(5):
+        x = S0 + rng.uniform(-0.05, 0.05, 7) * np.array([1, 1, 1, 1, 0, 0, 0])
+        a = paper_nmpc.solve(x)
+        b = ref.solve(x)
+        assert a.status == b.status == SolveStatus.SOLVED
+        np.testing.assert_allclose(a.u, b.u, atol=1e-5)
+
+
+def test_a_design_for_other_numbers_is_refused(paper_config, design) -> None:
+    other = dataclasses.replace(paper_config, w_bar=0.03)
+    with pytest.raises(ValueError, match="other profile numbers"):
+        RobustNMPC(other, design)
+    with pytest.raises(ValueError, match="other profile numbers"):
+        RobustNMPC(paper_config, design, z_star=1.35)

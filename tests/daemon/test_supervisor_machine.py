@@ -1,0 +1,190 @@
+"""The supervisor's state machine, driven through every path the daemon relies on."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import pytest
+
+from companion.link.modes import FlightMode
+from companion.supervisor.config import SupervisorConfig
+from companion.supervisor.machine import Action, Observation, State, Supervisor
+
+TICK_US = 100_000
+
+
+class Driver:
+    """Feeds observations every 0.1 s of autopilot time and records actions."""
+
+    def __init__(self, cfg: SupervisorConfig) -> None:
+        self.sup = Supervisor(cfg)
+        self.t = 0
+        self.obs = Observation(
+            t_us=0, link_healthy=True, armed=False, in_air=False, mode=FlightMode.HOLD,
+            feature_age_s=None, in_terminal_set=False, solver_failures=0,
+        )  # fmt: skip
+        self.actions: list[Action] = []
+
+    def tick(self, n: int = 1, **changes: object) -> Action:
+        action = Action.NONE
+        for _ in range(n):
+            self.t += TICK_US
+            self.obs = replace(self.obs, t_us=self.t, **changes)
+            action = self.sup.step(self.obs)
+            self.actions.append(action)
+        return action
+
+
+def fly_to_servo(d: Driver) -> None:
+    assert d.tick() == Action.NONE and d.sup.state == State.WAITING
+    assert d.tick() == Action.ARM and d.sup.state == State.ARMING
+    d.sup.done()
+    assert d.tick(armed=True) == Action.TAKEOFF and d.sup.state == State.TAKING_OFF
+    d.tick(mode=FlightMode.TAKEOFF)
+    d.sup.done()
+    assert d.tick(in_air=True, mode=FlightMode.HOLD) == Action.STREAM_HOLD
+    assert d.sup.state == State.PRIMING
+    actions = [d.tick() for _ in range(12)]
+    assert Action.START_OFFBOARD in actions and actions.count(Action.START_OFFBOARD) == 1
+    assert d.tick(mode=FlightMode.OFFBOARD, feature_age_s=0.05) == Action.SERVO
+    assert d.sup.state == State.SERVOING
+
+
+def test_auto_profile_arms_takes_off_primes_and_servos():
+    d = Driver(SupervisorConfig(auto=True, prime_s=1.0))
+    fly_to_servo(d)
+    # Priming streamed hold setpoints for prime_s before asking for OFFBOARD.
+    first_offboard = d.actions.index(Action.START_OFFBOARD)
+    first_hold = d.actions.index(Action.STREAM_HOLD)
+    assert (first_offboard - first_hold) * TICK_US / 1e6 >= 1.0
+
+
+def test_without_auto_it_never_arms_nor_takes_over():
+    d = Driver(SupervisorConfig(auto=False))
+    d.tick(20)
+    d.tick(20, armed=True, in_air=True)
+    assert Action.ARM not in d.actions
+    assert set(d.actions) == {Action.NONE}
+    assert d.sup.state == State.WAITING
+
+
+def test_target_lost_holds_then_reacquires():
+    d = Driver(SupervisorConfig(auto=True, t_lost_s=0.5, t_abort_s=5.0))
+    fly_to_servo(d)
+    assert d.tick(3, feature_age_s=0.6) == Action.STREAM_HOLD
+    assert d.sup.state == State.TARGET_LOST
+    assert d.tick(feature_age_s=0.05) == Action.SERVO
+    assert d.sup.state == State.SERVOING
+
+
+@pytest.mark.parametrize(("abort", "expected"), [("hold", Action.HAND_BACK), ("land", Action.LAND)])
+def test_target_lost_too_long_aborts(abort: str, expected: Action):
+    d = Driver(SupervisorConfig(auto=True, t_abort_s=2.0, abort_action=abort))
+    fly_to_servo(d)
+    actions = [d.tick(feature_age_s=1.0 + 0.1 * i) for i in range(25)]
+    assert expected in actions
+    assert (actions.index(expected) + 1) * TICK_US / 1e6 == pytest.approx(2.0, abs=0.15)
+    assert d.sup.state == State.ABORTING
+    d.sup.done()
+    d.tick()
+    assert d.sup.state == State.DONE
+
+
+def test_pilot_takeover_stops_commanding_and_never_takes_back():
+    d = Driver(SupervisorConfig(auto=True))
+    fly_to_servo(d)
+    assert d.tick(mode=FlightMode.POSITION) == Action.STOP_STREAMING
+    assert d.sup.state == State.PILOT_TOOK_OVER
+    later = [d.tick(mode=FlightMode.OFFBOARD) for _ in range(30)]
+    assert Action.SERVO not in later and Action.START_OFFBOARD not in later
+    assert d.sup.state == State.DONE
+
+
+def test_stale_telemetry_stops_commanding_and_resumes_from_the_failsafe_hold():
+    d = Driver(SupervisorConfig(auto=True, resume_after_link_loss=True))
+    fly_to_servo(d)
+    assert d.tick(link_healthy=False) == Action.STOP_STREAMING
+    assert d.sup.state == State.LINK_LOST
+    assert set(d.tick() for _ in range(10)) == {Action.NONE}
+    assert d.tick(link_healthy=True, mode=FlightMode.HOLD) == Action.STREAM_HOLD
+    assert d.sup.state == State.PRIMING
+
+
+def test_stale_telemetry_without_resume_ends():
+    d = Driver(SupervisorConfig(auto=True, resume_after_link_loss=False))
+    fly_to_servo(d)
+    d.tick(link_healthy=False)
+    d.tick(link_healthy=True, mode=FlightMode.HOLD)
+    assert d.sup.state == State.DONE
+
+
+def test_solver_failures_hold_until_the_solver_recovers():
+    d = Driver(SupervisorConfig(auto=True, max_solver_failures=3))
+    fly_to_servo(d)
+    assert d.tick(solver_failures=2) == Action.SERVO  # the NMPC's fallback law still flies
+    assert d.tick(solver_failures=4) == Action.STREAM_HOLD
+    assert d.sup.state == State.SOLVER_HOLD
+    assert d.tick(solver_failures=0) == Action.SERVO
+
+
+def test_converged_after_the_dwell_hands_back():
+    d = Driver(SupervisorConfig(auto=True, converged_dwell_s=1.0, on_converged="hold"))
+    fly_to_servo(d)
+    d.tick(5, in_terminal_set=True)
+    d.tick(in_terminal_set=False)  # leaving the set restarts the dwell
+    actions = [d.tick(in_terminal_set=True) for _ in range(12)]
+    assert Action.HAND_BACK in actions
+    assert actions.index(Action.HAND_BACK) == 10  # 1.0 s after re-entering
+    assert d.sup.state == State.FINISHING
+
+
+def test_converged_continue_keeps_servoing():
+    d = Driver(SupervisorConfig(auto=True, converged_dwell_s=0.5, on_converged="continue"))
+    fly_to_servo(d)
+    actions = [d.tick(in_terminal_set=True) for _ in range(20)]
+    assert set(actions) == {Action.SERVO}
+    assert d.sup.state == State.CONVERGED
+
+
+def test_stop_request_hands_back_then_exits_after_linger():
+    d = Driver(SupervisorConfig(auto=True, linger_s=0.5))
+    fly_to_servo(d)
+    assert d.tick(stop_requested=True) == Action.HAND_BACK
+    assert d.sup.state == State.STOPPING
+    d.sup.done()
+    d.tick()
+    assert d.sup.state == State.DONE
+    assert d.tick(6) == Action.EXIT
+    assert d.sup.exit_code == 0
+
+
+def test_failed_command_ends_with_a_non_zero_exit():
+    d = Driver(SupervisorConfig(auto=True))
+    d.tick()
+    assert d.tick() == Action.ARM
+    d.sup.failed(d.t, "arming denied")
+    assert d.sup.state == State.DONE and d.sup.exit_code == 1
+
+
+def test_every_transition_is_recorded_with_a_reason():
+    d = Driver(SupervisorConfig(auto=True))
+    seen = []
+    d.sup.on_transition = lambda old, new, why: seen.append((old, new, why))
+    fly_to_servo(d)
+    assert [new for _, new, _ in seen] == [
+        State.WAITING, State.ARMING, State.TAKING_OFF, State.PRIMING, State.SERVOING,
+    ]  # fmt: skip
+    assert all(why for _, _, why in seen)
+
+
+def test_alternating_lost_and_solver_hold_still_aborts():
+    d = Driver(SupervisorConfig(auto=True, t_abort_s=2.0, max_solver_failures=3))
+    fly_to_servo(d)
+    actions = []
+    for i in range(40):
+        lost = i % 4 < 2
+        actions.append(d.tick(feature_age_s=0.9 if lost else 0.05, solver_failures=5))
+        if d.sup.state == State.ABORTING:
+            break
+    assert d.sup.state == State.ABORTING
+    assert len(actions) * TICK_US / 1e6 == pytest.approx(2.0, abs=0.25)

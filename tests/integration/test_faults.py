@@ -1,0 +1,141 @@
+"""Failures the companion must survive, in the real SITL over real UDP, judged by truth.
+
+Each test flies the paper scenario and injects one fault the way it would happen: the SITL
+hides the target or cuts its API link on a command (SITL-only test hooks on its GCS link), the
+companion process is killed and restarted, a GCS takes the vehicle out of OFFBOARD, garbage
+arrives on the companion's port, frames drop and arrive late.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import pytest
+from flightcheck import assert_converged_safely
+from flightlib import FlightControl, derived_profile, fly, transition_time
+from pymavlink.dialects.v20 import common as mavlink
+
+pytestmark = [pytest.mark.integration, pytest.mark.slow]
+SPEED = 2.0
+
+
+def states(res) -> list[str]:
+    return [tr["to"] for tr in (res.companion or {}).get("transitions", [])]
+
+
+def test_target_hidden_for_2s_holds_reacquires_and_converges(tmp_path: Path):
+    def hide(ctl: FlightControl) -> None:
+        ctl.wait_state("servoing")
+        time.sleep(1.0 / SPEED)  # 1 s of sim time into the servo
+        ctl.sitl_command(mavlink.MAV_CMD_USER_1, 1, component=100)
+        time.sleep(2.0 / SPEED)
+        ctl.sitl_command(mavlink.MAV_CMD_USER_1, 0, component=100)
+
+    res = fly(tmp_path, speed=SPEED, during=hide)
+    seq = states(res)
+    assert "target_lost" in seq
+    assert seq.index("target_lost") < len(seq) - 1 and "aborting" not in seq
+    lost = transition_time(res.companion, "target_lost")
+    back = [
+        tr["t"] for tr in res.companion["transitions"] if tr["to"] == "servoing" and tr["t"] > lost
+    ]
+    assert back and 1.5 <= back[0] - lost <= 3.0
+    assert_converged_safely(res)
+
+
+def test_companion_killed_failsafe_holds_then_a_restart_converges(tmp_path: Path):
+    seen = {}
+
+    def kill_and_restart(ctl: FlightControl) -> None:
+        ctl.wait_state("servoing")
+        time.sleep(1.5 / SPEED)
+        ctl.kill_companion()
+        gcs = ctl.gcs()
+        gcs.mav.heartbeat_send(6, 8, 0, 0, 0)
+        hb = gcs.recv_match(
+            type="HEARTBEAT",
+            blocking=True,
+            timeout=10,
+            condition="HEARTBEAT.custom_mode == 50593792",
+        )
+        seen["failsafe_hold"] = hb is not None
+        ctl.start_companion()
+
+    res = fly(tmp_path, speed=SPEED, during=kill_and_restart, timeout_s=150)
+    assert seen["failsafe_hold"], "the SITL did not fall back to AUTO_LOITER"
+    assert "priming" in states(res)  # the second companion took over from the hold
+    assert_converged_safely(res)
+
+
+def test_link_cut_for_3s_stops_commanding_then_resumes(tmp_path: Path):
+    def cut(ctl: FlightControl) -> None:
+        ctl.wait_state("servoing")
+        time.sleep(1.0 / SPEED)
+        ctl.sitl_command(mavlink.MAV_CMD_USER_2, 3.0)
+
+    res = fly(tmp_path, speed=SPEED, during=cut, timeout_s=150)
+    seq = states(res)
+    assert "link_lost" in seq
+    assert seq[seq.index("link_lost") + 1] == "priming"
+    assert_converged_safely(res)
+
+
+def test_gcs_taking_the_vehicle_out_of_offboard_ends_the_servo(tmp_path: Path):
+    def take_over(ctl: FlightControl) -> None:
+        ctl.wait_state("servoing")
+        time.sleep(1.0 / SPEED)
+        ctl.sitl_command(mavlink.MAV_CMD_DO_SET_MODE, 1, 3, 0)  # POSCTL
+
+    res = fly(tmp_path, speed=SPEED, during=take_over)
+    seq = states(res)
+    assert "pilot_took_over" in seq
+    after = seq[seq.index("pilot_took_over") + 1 :]
+    assert after == ["done"], seq  # never took it back
+    assert res.companion_exit == 0
+
+
+def test_garbage_on_the_companion_port_is_ignored(tmp_path: Path):
+    def flood(ctl: FlightControl) -> None:
+        ctl.wait_state("servoing")
+        ctl.garbage_to_companion(3000)
+
+    res = fly(tmp_path, speed=SPEED, during=flood)
+    assert_converged_safely(res)
+
+
+def test_frame_drops_and_latency(tmp_path: Path):
+    res = fly(
+        tmp_path,
+        speed=SPEED,
+        sitl_args=("--set", "camera.drop_probability=0.3", "--set", "camera.latency_s=0.05"),
+    )
+    # A third of the frames lost and 50 ms late: the servo flies on older features.
+    assert_converged_safely(res, v_tol=0.1)
+    assert res.companion["frames_dropped"] > 0
+
+
+def test_mpegts_stream_through_videocapture(tmp_path: Path):
+    # MPEG-TS frames carry no capture time: they are stamped on arrival less the stream's
+    # latency (about 0.1 s through FFmpeg here).
+    profile = derived_profile(
+        tmp_path,
+        {
+            "vision.source": {
+                "kind": "video",
+                "uri": "udp://127.0.0.1:5700",
+                "timeout_s": 5.0,
+                "capture_latency_s": 0.1,
+            },
+        },
+    )
+    res = fly(
+        tmp_path,
+        profile=profile,
+        speed=1.0,
+        timeout_s=150,
+        sitl_args=("--set", "camera.mpegts_url=udp://127.0.0.1:5700"),
+    )
+    # The stream's ~0.1 s of encode/decode latency (real time here) tilts the vehicle later
+    # than planned; the target's edge margin is not asserted on this path.
+    assert_converged_safely(res, in_view=False)
