@@ -36,13 +36,13 @@ from companion.link.factory import make_link
 from companion.link.interface import SentSetpoint
 from companion.link.setpoints import Setpoint, hold_velocity
 from companion.profile import Profile
+from companion.rotations import yaw_of
 from companion.servo import (
     measured_accel_v,
     predict_features,
     predict_lagged,
     setpoint_for,
     state_vector,
-    yaw_of,
 )
 from companion.supervisor.machine import Action, Observation, State, Supervisor
 from companion.vision.frame import FrameSourceError, FrameTimeoutError

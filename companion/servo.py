@@ -14,12 +14,6 @@ from companion.control.setpoints import attitude_target, rz, velocity_target
 from companion.link.setpoints import AttitudeSetpoint, Setpoint, VelocitySetpoint
 
 
-def yaw_of(q: tuple[float, float, float, float]) -> float:
-    """Yaw (rad, NED) of a body FRD -> NED quaternion (w, x, y, z), ZYX convention."""
-    w, x, y, z = q
-    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-
-
 def state_vector(s: np.ndarray, v_ned: tuple[float, float, float], yaw: float) -> np.ndarray:
     """x = (s1, s2, s3, s4, v^v) with v^v = Rz(psi)^T v^n (m/s, V)."""
     v_v = rz(yaw).T @ np.asarray(v_ned, dtype=float)

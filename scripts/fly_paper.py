@@ -24,7 +24,7 @@ from plots import write_plots
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=ROOT / "out" / "demo")
-    ap.add_argument("--speed", type=float, default=4.0, help="SITL speed (x real time)")
+    ap.add_argument("--speed", type=float, default=2.0, help="SITL speed (x real time)")
     ap.add_argument("--timeout", type=float, default=120.0, help="wall seconds before giving up")
     ap.add_argument("--echo", action="store_true", help="show the SITL's and companion's logs")
     args = ap.parse_args()

@@ -4,6 +4,7 @@ waited for when it fails."""
 from __future__ import annotations
 
 import math
+import socket
 import time
 from collections.abc import Callable
 from typing import Any
@@ -33,6 +34,8 @@ class MavClient:
             dialect="common",
             **kw,
         )
+        # A slow test must not lose the reply it waits for to a full socket buffer.
+        self.conn.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
         self.target_system = system_id
         self.last_heartbeat: Any = None
         self.statustexts: list[str] = []
@@ -79,13 +82,28 @@ class MavClient:
         )
 
     def command(
-        self, command: int, *params: float, component: int = 1, timeout: float = 3.0
+        self,
+        command: int,
+        *params: float,
+        component: int = 1,
+        timeout: float = 3.0,
+        attempts: int = 3,
     ) -> int:
-        """COMMAND_LONG; returns the MAV_RESULT of its COMMAND_ACK."""
+        """COMMAND_LONG; returns the MAV_RESULT of its COMMAND_ACK. Like any MAVLink client,
+        it re-sends (confirmation + 1) when no ACK comes: UDP may drop a datagram."""
         p = list(params) + [0.0] * (7 - len(params))
-        self.conn.mav.command_long_send(self.target_system, component, command, 0, *p)
-        ack = self.recv("COMMAND_ACK", timeout, cond=lambda m: m.command == command)
-        return int(ack.result)
+        for confirmation in range(attempts):
+            self.conn.mav.command_long_send(
+                self.target_system, component, command, confirmation, *p
+            )
+            try:
+                ack = self.recv(
+                    "COMMAND_ACK", timeout / attempts, cond=lambda m: m.command == command
+                )
+            except TimeoutError:
+                continue
+            return int(ack.result)
+        raise TimeoutError(f"no COMMAND_ACK for command {command} after {attempts} attempts")
 
     def arm(self, arm: bool = True, force: bool = False) -> int:
         return self.command(

@@ -13,6 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from companion.rotations import quat_from_euler
+
 G = 9.8  # m/s^2, SPEC.md section 2
 
 
@@ -58,19 +60,6 @@ def roll_pitch(h: np.ndarray) -> tuple[float, float]:
     return math.asin(h[1] / t), math.atan(h[0] / (h[2] - G))
 
 
-def quaternion_zyx(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
-    """(w, x, y, z) of ``R = Rz(yaw) Ry(pitch) Rx(roll)``."""
-    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
-    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
-    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
-    return (
-        cr * cp * cy + sr * sp * sy,
-        sr * cp * cy - cr * sp * sy,
-        cr * sp * cy + sr * cp * sy,
-        cr * cp * sy - sr * sp * cy,
-    )
-
-
 def rotation_from_quaternion(q: tuple[float, float, float, float]) -> np.ndarray:
     """Rotation matrix (body -> NED) of a unit quaternion (w, x, y, z)."""
     w, x, y, z = q
@@ -93,7 +82,7 @@ def attitude_target(
     roll, pitch = roll_pitch(h)
     yaw = psi + psidot * delta
     return AttitudeTarget(
-        q=quaternion_zyx(roll, pitch, yaw),
+        q=quat_from_euler(roll, pitch, yaw),
         yaw_rate=float(psidot),
         thrust_normalized=min(1.0, max(0.0, hover_thrust * t / G)),
         roll=roll,

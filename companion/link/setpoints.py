@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from companion.rotations import quat_from_euler
+
 # SET_ATTITUDE_TARGET: ignore body roll and pitch rate -> attitude + yaw rate + thrust.
 ATTITUDE_TYPE_MASK = (
     mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
@@ -71,19 +73,7 @@ class VelocitySetpoint:
 
 
 Setpoint = AttitudeSetpoint | VelocitySetpoint
-
-
-def quat_from_euler(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
-    """(w, x, y, z) of R = Rz(yaw) Ry(pitch) Rx(roll) (ZYX Euler, rad; body FRD -> NED)."""
-    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
-    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
-    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
-    return (
-        cr * cp * cy + sr * sp * sy,
-        sr * cp * cy - cr * sp * sy,
-        cr * sp * cy + sr * cp * sy,
-        cr * cp * sy - sr * sp * cy,
-    )
+__all__ = ["AttitudeSetpoint", "Setpoint", "VelocitySetpoint", "encode_setpoint", "quat_from_euler"]
 
 
 def hold_velocity() -> VelocitySetpoint:

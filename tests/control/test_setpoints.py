@@ -10,6 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from companion.control import setpoints as sp
+from companion.rotations import quat_from_euler
 
 h_comp = st.floats(-2.0, 2.0, allow_nan=False)
 
@@ -43,7 +44,7 @@ def test_signs_forward_acceleration_pitches_nose_down_right_rolls_right() -> Non
 
 def test_quaternion_matches_zyx_rotation() -> None:
     roll, pitch, yaw = 0.1, -0.2, 0.7
-    R = sp.rotation_from_quaternion(sp.quaternion_zyx(roll, pitch, yaw))
+    R = sp.rotation_from_quaternion(quat_from_euler(roll, pitch, yaw))
     cr, sr, cp, s_p = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch)
     Rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
     Ry = np.array([[cp, 0, s_p], [0, 1, 0], [-s_p, 0, cp]])
