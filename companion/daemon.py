@@ -300,6 +300,8 @@ class Companion:
         elif action in (Action.STREAM_HOLD, Action.START_OFFBOARD):
             self._last_result = None if action == Action.START_OFFBOARD else self._last_result
             self.link.set_setpoint(self._hold_setpoint())
+            if self.supervisor.state == State.SOLVER_HOLD:
+                await self._probe_solver(now_us)
             if action == Action.START_OFFBOARD:
                 self._command(self.link.start_offboard(), "start offboard")
         elif action == Action.STOP_STREAMING:
@@ -416,6 +418,17 @@ class Companion:
                 else "",
             }
         )
+
+    async def _probe_solver(self, now_us: int) -> None:
+        """While holding for solver failures, keep solving (without flying the result) so
+        that the supervisor sees when the solver recovers."""
+        feat, st = self._feature, self.link.state
+        if feat is None or feat.s is None or st.velocity_ned is None or st.attitude is None:
+            return
+        x = state_vector(feat.s, st.velocity_ned, yaw_of(st.attitude.q))
+        result, _ = await self._solve(x, now_us)
+        if result is not None:
+            self._solver_failures = self._solver_failures + 1 if result.used_fallback else 0
 
     async def _solve(self, x: np.ndarray, now_us: int) -> tuple[SolveResult | None, bool]:
         """Solve in the worker; (result, late). A solve over its budget is late: the loop goes
