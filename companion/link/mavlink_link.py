@@ -22,6 +22,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from companion.link.base import TelemetryWaits
 from companion.link.clock import AutopilotClock
 from companion.link.config import LinkConfig
 from companion.link.errors import (
@@ -30,11 +31,10 @@ from companion.link.errors import (
     ConnectTimeoutError,
     LinkClosedError,
     LinkError,
-    ModeTimeoutError,
     NoSetpointError,
 )
 from companion.link.gcs import named_value_float_message, statustext_messages
-from companion.link.interface import SentSetpoint, SetpointListener, VehicleLink
+from companion.link.interface import SentSetpoint, SetpointListener
 from companion.link.modes import FlightMode, modes_for
 from companion.link.setpoints import Setpoint, encode_setpoint
 from companion.link.signing import enable_signing, read_signing_key
@@ -68,7 +68,7 @@ class _Sink:
         self.write = write
 
 
-class MavlinkLink(VehicleLink):
+class MavlinkLink(TelemetryWaits):
     """:class:`VehicleLink` on pymavlink (``common`` dialect) over UDP or a serial port."""
 
     def __init__(
@@ -281,58 +281,6 @@ class MavlinkLink(VehicleLink):
         sent = self._timesync_sent.pop(int(msg.ts1), None)
         if sent is not None:
             self.clock.add_timesync(sent, now, int(msg.tc1) / 1000.0)
-
-    async def _wait_for(self, predicate: Callable[[], bool], timeout_s: float) -> None:
-        """Wait (on received messages) until ``predicate()``; TimeoutError after ``timeout_s``."""
-        deadline = time.monotonic() + timeout_s
-        while not predicate():
-            left = deadline - time.monotonic()
-            if left <= 0:
-                raise TimeoutError
-            self._changed.clear()
-            with contextlib.suppress(TimeoutError):
-                # Also re-check periodically: the predicate may depend on local time.
-                async with asyncio.timeout(min(left, 0.1)):
-                    await self._changed.wait()
-
-    async def wait_healthy(self, timeout_s: float) -> None:
-        try:
-            await self._wait_for(self.healthy, timeout_s)
-        except TimeoutError:
-            s = self._state
-            raise LinkError(
-                f"telemetry not healthy within {timeout_s:g} s (heartbeat"
-                f" {s.last_heartbeat_local_s is not None}, attitude"
-                f" {s.last_attitude_local_s is not None}, velocity"
-                f" {s.last_velocity_local_s is not None})"
-            ) from None
-
-    async def wait_mode(self, mode: FlightMode, timeout_s: float) -> None:
-        try:
-            await self._wait_for(lambda: self._state.mode is mode, timeout_s)
-        except TimeoutError:
-            raise ModeTimeoutError(
-                f"HEARTBEAT did not show {mode.value} within {timeout_s:g} s"
-                f" (still {self._state.mode_label})"
-            ) from None
-
-    async def sleep_autopilot(self, seconds: float) -> None:
-        """Sleep ``seconds`` of the autopilot's clock (local time if it has none yet)."""
-        start = self.autopilot_time_us()
-        if start is None:
-            await asyncio.sleep(seconds)
-            return
-        target = start + seconds * 1e6
-        while True:
-            now = self.autopilot_time_us()
-            left_s = (target - now) / 1e6 if now is not None else seconds
-            if left_s <= 0:
-                return
-            # Short steps: the clock's rate can change under a loaded SITL.
-            await asyncio.sleep(min(max(self.clock.local_delay(left_s), 0.001), 0.1))
-
-    def _mode_changed(self, change: Any) -> None:
-        log.info("mode %s", change.label)
 
     # ------------------------------------------------------------------ send
     def _write(self, buf: bytes) -> None:

@@ -1,0 +1,82 @@
+"""What every backend of :class:`VehicleLink` does the same way: waiting on telemetry.
+
+A backend keeps a :class:`VehicleState` in ``_state``, sets the ``_changed`` event on every
+telemetry update, and has an :class:`AutopilotClock` in ``clock``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import time
+from collections.abc import Callable
+from typing import Any
+
+from companion.link.clock import AutopilotClock
+from companion.link.errors import LinkError, ModeTimeoutError
+from companion.link.interface import VehicleLink
+from companion.link.modes import FlightMode
+from companion.link.state import VehicleState
+
+log = logging.getLogger("companion.link")
+
+
+class TelemetryWaits(VehicleLink):
+    """Waits on the live state; concrete for every backend."""
+
+    _state: VehicleState
+    _changed: asyncio.Event
+    clock: AutopilotClock
+
+    async def _wait_for(self, predicate: Callable[[], bool], timeout_s: float) -> None:
+        """Wait (on received messages) until ``predicate()``; TimeoutError after ``timeout_s``."""
+        deadline = time.monotonic() + timeout_s
+        while not predicate():
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise TimeoutError
+            self._changed.clear()
+            with contextlib.suppress(TimeoutError):
+                # Also re-check periodically: the predicate may depend on local time.
+                async with asyncio.timeout(min(left, 0.1)):
+                    await self._changed.wait()
+
+    async def wait_healthy(self, timeout_s: float) -> None:
+        try:
+            await self._wait_for(self.healthy, timeout_s)
+        except TimeoutError:
+            s = self._state
+            raise LinkError(
+                f"telemetry not healthy within {timeout_s:g} s (heartbeat"
+                f" {s.last_heartbeat_local_s is not None}, attitude"
+                f" {s.last_attitude_local_s is not None}, velocity"
+                f" {s.last_velocity_local_s is not None})"
+            ) from None
+
+    async def wait_mode(self, mode: FlightMode, timeout_s: float) -> None:
+        try:
+            await self._wait_for(lambda: self._state.mode is mode, timeout_s)
+        except TimeoutError:
+            raise ModeTimeoutError(
+                f"HEARTBEAT did not show {mode.value} within {timeout_s:g} s"
+                f" (still {self._state.mode_label})"
+            ) from None
+
+    async def sleep_autopilot(self, seconds: float) -> None:
+        """Sleep ``seconds`` of the autopilot's clock (local time if it has none yet)."""
+        start = self.autopilot_time_us()
+        if start is None:
+            await asyncio.sleep(seconds)
+            return
+        target = start + seconds * 1e6
+        while True:
+            now = self.autopilot_time_us()
+            left_s = (target - now) / 1e6 if now is not None else seconds
+            if left_s <= 0:
+                return
+            # Short steps: the clock's rate can change under a loaded SITL.
+            await asyncio.sleep(min(max(self.clock.local_delay(left_s), 0.001), 0.1))
+
+    def _mode_changed(self, change: Any) -> None:
+        log.info("mode %s", change.label)
