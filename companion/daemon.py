@@ -133,6 +133,7 @@ class Companion:
         self._follower: asyncio.Task[None] | None = None
         self._solver_failures = 0
         self._stop = False
+        self._engaged = profile.supervisor.auto  # a GCS start/stop command changes it
         self._tasks: set[asyncio.Task[Any]] = set()
         self._pending_latency: int | None = None  # capture time of the features being sent
         self._last_solved_frame = -1
@@ -155,6 +156,8 @@ class Companion:
             source = make_frame_source(self.vision_cfg, self.profile.camera, self._clock_us)
             await self.link.connect()
             self.link.add_setpoint_listener(self._on_setpoint_sent)
+            if not self.link.set_command_handler(self._on_command):
+                log.info("this link backend cannot receive GCS commands (start/stop)")
             async with source:
                 self._spawn(self._frames(source), "frames")
                 return await self._control()
@@ -167,6 +170,17 @@ class Companion:
             self._solver_pool.shutdown(wait=False, cancel_futures=True)
             if self.flight_log is not None:
                 self.flight_log.close()
+
+    def _on_command(self, command: int, params: tuple[float, ...]) -> int:
+        """MAV_CMD_USER_1 to the companion's component: param1 1 starts servoing (a flying
+        vehicle is taken over even without supervisor.auto), 0 stops (hold, hand back, wait)."""
+        if command != mavlink.MAV_CMD_USER_1:
+            return mavlink.MAV_RESULT_UNSUPPORTED
+        if params[0] not in (0.0, 1.0):
+            return mavlink.MAV_RESULT_DENIED
+        self._engaged = params[0] == 1.0
+        log.info("GCS: %s servoing", "start" if self._engaged else "stop")
+        return mavlink.MAV_RESULT_ACCEPTED
 
     def request_stop(self) -> None:
         log.info("stop requested: holding and handing back")
@@ -285,6 +299,7 @@ class Companion:
             armed=st.armed,
             in_air=st.in_air,
             mode=st.mode,
+            engaged=self._engaged,
             feature_age_s=age,
             in_terminal_set=in_set,
             solver_failures=self._solver_failures,

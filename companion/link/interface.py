@@ -29,6 +29,7 @@ class SentSetpoint:
 
 
 SetpointListener = Callable[[SentSetpoint], None]
+CommandHandler = Callable[[int, tuple[float, ...]], int]
 
 
 class VehicleLink(abc.ABC):
@@ -107,6 +108,12 @@ class VehicleLink(abc.ABC):
     @abc.abstractmethod
     def add_setpoint_listener(self, listener: SetpointListener) -> None:
         """``listener(SentSetpoint)`` is called for every setpoint sent (keep it cheap)."""
+
+    def set_command_handler(self, handler: CommandHandler) -> bool:
+        """Answer COMMAND_LONG addressed to this companion (e.g. from a GCS, forwarded by the
+        autopilot) with ``handler(command, params) -> MAV_RESULT``; False if the backend
+        cannot receive commands."""
+        return False
 
     @abc.abstractmethod
     def send_statustext(self, severity: int, text: str) -> None: ...

@@ -34,7 +34,7 @@ from companion.link.errors import (
     NoSetpointError,
 )
 from companion.link.gcs import named_value_float_message, statustext_messages
-from companion.link.interface import SentSetpoint, SetpointListener
+from companion.link.interface import CommandHandler, SentSetpoint, SetpointListener
 from companion.link.modes import FlightMode, modes_for
 from companion.link.setpoints import Setpoint, encode_setpoint
 from companion.link.signing import enable_signing, read_signing_key
@@ -102,6 +102,7 @@ class MavlinkLink(TelemetryWaits):
         self._stream_task: asyncio.Task[None] | None = None
         self._setpoint: Setpoint | None = None
         self._setpoint_listeners: list[SetpointListener] = []
+        self._command_handler: CommandHandler | None = None
         self.setpoints_sent = 0
         self.last_sent: SentSetpoint | None = None
         self.stream_started_us: int | None = None
@@ -246,8 +247,49 @@ class MavlinkLink(TelemetryWaits):
                 counters.bad_data += 1
                 log.exception("error handling %s", msg.get_type())
 
+    def set_command_handler(self, handler: CommandHandler) -> bool:
+        self._command_handler = handler
+        return True
+
+    def _command_for_us(self, msg: Any) -> bool:
+        """COMMAND_LONG addressed to this companion (from any system: a GCS's come forwarded by
+        the autopilot): answered with the handler's result, or UNSUPPORTED without one."""
+        if msg.get_type() != "COMMAND_LONG":
+            return False
+        if (msg.target_system, msg.target_component) != (
+            self.cfg.source_system,
+            self.cfg.own_component,
+        ):
+            return False
+        params = (
+            msg.param1,
+            msg.param2,
+            msg.param3,
+            msg.param4,
+            msg.param5,
+            msg.param6,
+            msg.param7,
+        )
+        handler = self._command_handler
+        try:
+            result = (
+                handler(int(msg.command), params) if handler else mavlink.MAV_RESULT_UNSUPPORTED
+            )
+        except Exception:  # a handler bug must not take the link down
+            log.exception("command %d handler failed", msg.command)
+            result = mavlink.MAV_RESULT_FAILED
+        self._send(
+            self._tx.command_ack_encode(
+                msg.command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()
+            )
+        )
+        return True
+
     def _dispatch(self, msg: Any, now: float, addr: Address | None) -> None:
         counters = self._state.counters
+        if self._command_for_us(msg):
+            counters.messages += 1
+            return
         source = (msg.get_srcSystem(), msg.get_srcComponent())
         if source != (self.cfg.target_system, self.cfg.target_component):
             counters.ignored_sources[source] += 1

@@ -76,6 +76,7 @@ class Observation:
     in_terminal_set: bool
     solver_failures: int
     stop_requested: bool = False
+    engaged: bool = True  # the GCS's start/stop command (MAV_CMD_USER_1 to the companion)
 
 
 class Supervisor:
@@ -95,6 +96,7 @@ class Supervisor:
         self._takeoff_done = False
         self._final_done = False
         self._offboard_asked = False
+        self._stop_then_wait = False
         self._servo_ok_us: int | None = None  # last tick spent servoing (not holding)
         self.transitions: list[tuple[int, State, State, str]] = []
         self.on_transition = None  # callable(old, new, reason), e.g. STATUSTEXT to the GCS
@@ -157,6 +159,12 @@ class Supervisor:
                 return Action.STOP_STREAMING
             s = self.state
 
+        # The GCS disengaged the servo: hand back, then wait for the next start.
+        if not obs.engaged and (s in COMMANDING or s == State.PRIMING) and s != State.STOPPING:
+            self._stop_then_wait = True
+            self._go(t, State.STOPPING, "disengaged by the GCS: holding and handing back")
+            s = self.state
+
         # Telemetry stale: stop commanding (the autopilot's offboard-loss failsafe takes over).
         quiet = (State.CONNECTING, State.LINK_LOST, State.DONE, State.STOPPING)
         if s not in quiet and not obs.link_healthy:
@@ -175,11 +183,11 @@ class Supervisor:
 
         if s == State.WAITING:
             if obs.armed and obs.in_air:
-                if cfg.auto:
+                if obs.engaged:
                     self._go(t, State.PRIMING, "vehicle flying: priming setpoints")
                     return Action.STREAM_HOLD
                 return Action.NONE
-            if not obs.armed and not obs.in_air and cfg.auto:
+            if not obs.armed and not obs.in_air and cfg.auto and obs.engaged:
                 self._arm_done = False
                 self._go(t, State.ARMING, "on the ground, profile allows arming")
                 self._pending = True
@@ -222,7 +230,11 @@ class Supervisor:
 
         if s == State.STOPPING:
             if self._final_done or self._in_state_s(t) > cfg.step_timeout_s:
-                self._go(t, State.DONE, "handed back after stop request")
+                if self._stop_then_wait and not obs.stop_requested:
+                    self._stop_then_wait = False
+                    self._go(t, State.WAITING, "handed back: waiting for the GCS to start again")
+                else:
+                    self._go(t, State.DONE, "handed back after stop request")
                 return Action.NONE
             if not self._pending:
                 self._final_done = False

@@ -21,7 +21,7 @@ class Driver:
         self.t = 0
         self.obs = Observation(
             t_us=0, link_healthy=True, armed=False, in_air=False, mode=FlightMode.HOLD,
-            feature_age_s=None, in_terminal_set=False, solver_failures=0,
+            feature_age_s=None, in_terminal_set=False, solver_failures=0, engaged=cfg.auto,
         )  # fmt: skip
         self.actions: list[Action] = []
 
@@ -188,3 +188,28 @@ def test_alternating_lost_and_solver_hold_still_aborts():
             break
     assert d.sup.state == State.ABORTING
     assert len(actions) * TICK_US / 1e6 == pytest.approx(2.0, abs=0.25)
+
+
+def test_a_gcs_start_engages_a_waiting_companion_and_stop_hands_back_and_waits():
+    d = Driver(SupervisorConfig(auto=False, prime_s=0.3))
+    d.tick(5, armed=True, in_air=True)
+    assert d.sup.state == State.WAITING and set(d.actions) == {Action.NONE}
+    assert d.tick(engaged=True) == Action.STREAM_HOLD  # the GCS said start
+    assert d.sup.state == State.PRIMING
+    assert Action.START_OFFBOARD in [d.tick() for _ in range(5)]
+    assert d.tick(mode=FlightMode.OFFBOARD, feature_age_s=0.05) == Action.SERVO
+    assert d.tick(engaged=False) == Action.HAND_BACK  # the GCS said stop
+    assert d.sup.state == State.STOPPING
+    d.sup.done()
+    d.tick(mode=FlightMode.HOLD)
+    assert d.sup.state == State.WAITING  # not done: the next start resumes
+    assert d.tick(3) == Action.NONE
+    assert d.tick(engaged=True) == Action.STREAM_HOLD
+    assert Action.ARM not in d.actions  # never arms without supervisor.auto
+
+
+def test_auto_profile_disengaged_never_arms():
+    d = Driver(SupervisorConfig(auto=True))
+    d.obs = replace(d.obs, engaged=False)
+    d.tick(10)
+    assert Action.ARM not in d.actions

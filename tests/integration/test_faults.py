@@ -139,3 +139,53 @@ def test_mpegts_stream_through_videocapture(tmp_path: Path):
     # The stream's ~0.1 s of encode/decode latency (real time here) tilts the vehicle later
     # than planned; the target's edge margin is not asserted on this path.
     assert_converged_safely(res, in_view=False)
+
+
+def test_gcs_starts_a_waiting_companion_and_sees_its_status(tmp_path: Path):
+    """Without supervisor.auto the companion waits; a GCS's MAV_CMD_USER_1 (forwarded by the
+    autopilot, as PX4 forwards) starts the servo; the GCS sees its STATUSTEXT and
+    NAMED_VALUE_FLOAT."""
+    import threading
+
+    profile = derived_profile(tmp_path, {"supervisor.auto": False})
+    seen: dict[str, set] = {"STATUSTEXT": set(), "NAMED_VALUE_FLOAT": set(), "ACK": set()}
+    stop = threading.Event()
+
+    def start(ctl: FlightControl) -> None:
+        ctl.wait_state("waiting")
+        gcs = ctl.gcs()
+        gcs.mav.heartbeat_send(6, 8, 0, 0, 0)  # the GCS link now answers this socket
+        time.sleep(2.0 / SPEED)
+        assert not any("-> priming" in line for line in ctl.companion.lines)  # still waiting
+
+        def listen() -> None:
+            while not stop.is_set():
+                try:
+                    msg = gcs.recv_match(blocking=True, timeout=0.2)
+                except (OSError, ValueError):  # the flight closed the connection
+                    return
+                if msg is None or msg.get_srcComponent() != 191:
+                    continue
+                kind = msg.get_type()
+                if kind == "STATUSTEXT":
+                    seen[kind].add(msg.text)
+                elif kind == "NAMED_VALUE_FLOAT":
+                    seen[kind].add(msg.name)
+                elif kind == "COMMAND_ACK" and msg.command == mavlink.MAV_CMD_USER_1:
+                    seen["ACK"].add(msg.result)
+
+        threading.Thread(target=listen, daemon=True).start()
+        ctl.sitl_command(mavlink.MAV_CMD_USER_1, 1, component=191)
+        ctl.wait_state("servoing")
+        ctl.wait_state("converged", timeout_s=60)
+        time.sleep(0.5)
+        stop.set()
+
+    try:
+        res = fly(tmp_path, profile=profile, speed=SPEED, during=start)
+    finally:
+        stop.set()
+    assert_converged_safely(res)
+    assert seen["ACK"] == {mavlink.MAV_RESULT_ACCEPTED}
+    assert any(text.startswith("IBVS:") for text in seen["STATUSTEXT"]), seen
+    assert {"s1", "s2", "s3", "s4", "xerr_P", "solve_ms"} <= seen["NAMED_VALUE_FLOAT"], seen
