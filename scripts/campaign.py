@@ -110,6 +110,7 @@ class DrawLimits:
     z_star_m: float
     w_bar: float
     t_abort_s: float
+    offboard_loss_s: float = 1.0  # the SITL's COM_OF_LOSS_T
     edge_min_px: float = 20.0  # the NMPC's visibility margin (10 px binned) plus slack
     s_inset: float = 0.1  # start this far inside |s1|, |s2| <= 1
     height_m: tuple[float, float] = (1.5, 3.8)
@@ -126,6 +127,7 @@ def limits_from_profile(profile: Path, **overrides: Any) -> DrawLimits:
         z_star_m=float(doc["desired"]["height_m"]),
         w_bar=float(doc["control"]["w_bar"]),
         t_abort_s=float(doc.get("supervisor", {}).get("t_abort_s", 5.0)),
+        offboard_loss_s=float(doc["sitl"].get("params", {}).get("COM_OF_LOSS_T", 1.0)),
         **overrides,
     )
 
@@ -254,7 +256,9 @@ def sitl_args(draw: FlightDraw) -> tuple[str, ...]:
     }
     args: list[str] = []
     for key, value in sets.items():
-        args += ["--set", f"{key}={json.dumps(value)}"]
+        # YAML, not JSON: YAML 1.1 reads "6e-05" (no dot) as a string, PyYAML writes 6.0e-05
+        text = yaml.safe_dump(value, default_flow_style=True, width=10_000)
+        args += ["--set", f"{key}={text.removesuffix(chr(10)).removesuffix('...').strip()}"]
     return tuple(args)
 
 
@@ -343,12 +347,49 @@ def states_of(rows: list[dict[str, str]]) -> list[str]:
     return seq
 
 
+def failsafe_mask(
+    truth: dict[str, np.ndarray],
+    state_t: np.ndarray,
+    states: list[str],
+    lo: float,
+    hi: float,
+    loss_s: float,
+) -> np.ndarray:
+    """Truth rows (bool) inside a failsafe window: from ``loss_s`` (COM_OF_LOSS_T) before the
+    autopilot left OFFBOARD inside [lo, hi] sim s until the companion is servoing again, in
+    OFFBOARD, with the whole target in view. The companion does not command there: the
+    autopilot flies its last setpoint, then its own failsafe (or the pilot)."""
+    t, mode = truth["t"], truth["custom_mode"]
+    idx = np.clip(np.searchsorted(state_t, t, side="right") - 1, 0, len(states) - 1)
+    servo = np.array([states[i] == "servoing" for i in idx]) & (t >= state_t[0])
+    back = servo & (mode == OFFBOARD_MODE) & (truth["points_in_image"] >= 1)
+    out = np.zeros_like(t, dtype=bool)
+    left = np.flatnonzero((mode[:-1] == OFFBOARD_MODE) & (mode[1:] != OFFBOARD_MODE)) + 1
+    for i in left:
+        if not lo <= t[i] <= hi:
+            continue
+        later = np.flatnonzero(back & (t > t[i]))
+        stop = t[later[0]] if len(later) else math.inf
+        out |= (t >= t[i] - loss_s - 0.1) & (t < stop)
+    return out
+
+
+def _margins(x: np.ndarray, lim: DrawLimits) -> dict[str, float]:
+    if not len(x):
+        return {}
+    margins = np.array((*lim.s_max, 0.5, 0.5, 0.5)) - np.abs(x)
+    names = ("s1", "s2", "s3", "s4", "vx", "vy", "vz")
+    return {n: float(margins[:, i].min()) for i, n in enumerate(names)}
+
+
 def _true_margins(truth: dict[str, np.ndarray], lo: float, hi: float, lim: DrawLimits):
     """Smallest bound - |x_i| (s1..s4, vx..vz) over [lo, hi] sim s, from the truth only."""
     t = truth["t"]
     mask = (t >= lo) & (t <= hi)
     if not mask.any():
         mask = np.ones_like(t, dtype=bool)
+    full = mask
+    controlled = mask & ~truth["failsafe"]
     centroid = np.mean(np.asarray(PAPER_TARGET, dtype=float), axis=0)
     yaw = truth["yaw"][mask]
     c, s = np.cos(yaw), np.sin(yaw)
@@ -364,12 +405,11 @@ def _true_margins(truth: dict[str, np.ndarray], lo: float, hi: float, lim: DrawL
             truth["vz"][mask],
         ]
     )
-    margins = np.array((*lim.s_max, 0.5, 0.5, 0.5)) - np.abs(x)
-    names = ("s1", "s2", "s3", "s4", "vx", "vy", "vz")
-    by = {n: float(margins[:, i].min()) for i, n in enumerate(names)}
-    view = bool(np.all(truth["points_in_image"][mask] >= 1))
-    edge = float(truth["min_edge_px"][mask].min())
-    return by, view, edge, mask
+    ctl = controlled[full]
+    by, by_fs = _margins(x[ctl], lim), _margins(x[~ctl], lim)
+    view = bool(np.all(truth["points_in_image"][controlled] >= 1))
+    edge = float(truth["min_edge_px"][controlled].min()) if controlled.any() else math.inf
+    return by, by_fs, view, edge, full
 
 
 def _fault_handled(
@@ -407,6 +447,10 @@ def _fault_handled(
     raise ValueError(fault)
 
 
+def _dt(truth: dict[str, np.ndarray]) -> float:
+    return float(np.median(np.diff(truth["t"]))) if len(truth["t"]) > 1 else 0.0
+
+
 def judge_flight(res: Any, draw: FlightDraw, record: dict[str, Any], lim: DrawLimits) -> dict:
     """One flight's outcome from the SITL truth log and every companion run's flight log."""
     out: dict[str, Any] = {"index": draw.index, "above_w_bar": draw.above_w_bar}
@@ -431,7 +475,19 @@ def judge_flight(res: Any, draw: FlightDraw, record: dict[str, Any], lim: DrawLi
         out.update(error="no truth log or never servoed", passed=False, violation=True)
         return out
     truth = {k: np.asarray(v) for k, v in read_truth_log(truth_path).items()}
-    by, view, edge, mask = _true_margins(truth, start, end or truth["t"][-1], lim)
+    hi = end or float(truth["t"][-1])
+    # Every run's states as one step function of sim time; a killed run is "dead" after it.
+    steps: list[tuple[float, str]] = []
+    for rows in logs:
+        steps += [(float(r["t"]), r["state"]) for r in rows if r.get("state")]
+        if rows:
+            steps.append((float(rows[-1]["t"]) + 0.15, "dead"))
+    steps.sort()
+    state_t = np.array([t for t, _ in steps])
+    truth["failsafe"] = failsafe_mask(
+        truth, state_t, [st for _, st in steps], start, hi, lim.offboard_loss_s
+    )
+    by, by_fs, view, edge, mask = _true_margins(truth, start, hi, lim)
     last = np.flatnonzero(mask)[-1]
     goal = np.mean(np.asarray(PAPER_TARGET, dtype=float), axis=0) - (0, 0, lim.z_star_m)
     pos = np.array([truth["x"][last], truth["y"][last], truth["z"][last]])
@@ -469,6 +525,8 @@ def judge_flight(res: Any, draw: FlightDraw, record: dict[str, Any], lim: DrawLi
         min_s_margin=round(min(by[n] for n in ("s1", "s2", "s3", "s4")), 5),
         min_v_margin=round(min(by[n] for n in ("vx", "vy", "vz")), 5),
         min_input_margin=round(min(u_by.values()), 6),
+        failsafe_s=round(float(np.count_nonzero(truth["failsafe"] & mask)) * _dt(truth), 2),
+        failsafe_margin_by={k: round(v, 5) for k, v in by_fs.items()},
         target_always_in_view=view,
         min_edge_px=round(edge, 2),
         violation=violation,

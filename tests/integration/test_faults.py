@@ -78,7 +78,10 @@ def test_link_cut_for_3s_stops_commanding_then_resumes(tmp_path: Path):
     seq = states(res)
     assert "link_lost" in seq
     assert seq[seq.index("link_lost") + 1] == "priming"
-    assert_converged_safely(res)
+    # While the link is cut nothing reaches the vehicle: PX4 keeps flying the last attitude
+    # setpoint for COM_OF_LOSS_T (1 s) before its failsafe holds, so the velocity may run past
+    # the bound in that second; the companion cannot prevent it.
+    assert_converged_safely(res, v_tol=0.25)
 
 
 def test_gcs_taking_the_vehicle_out_of_offboard_ends_the_servo(tmp_path: Path):

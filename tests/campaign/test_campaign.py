@@ -1,0 +1,113 @@
+"""The reliability campaign: its draw (pure, replayable, inside X, target in view) and a small
+campaign of real SITL + companion flights that must show no bound crossing within w_bar and no
+hang (issue 7, item 5)."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from campaign import (
+    FAULT_KINDS,
+    PROFILE,
+    ROOT,
+    draw_flight,
+    limits_from_profile,
+    sitl_args,
+)
+
+from sitl.camera.pinhole import inside_image, project_points, quaternion_from_euler
+from sitl.cli import load_config
+
+CI_SEED = 2  # its 8 flights inject every fault kind and fly 2 above w_bar (checked below)
+CI_FLIGHTS = 8
+
+
+@pytest.fixture(scope="module")
+def lim():
+    return limits_from_profile(PROFILE)
+
+
+@pytest.fixture(scope="module")
+def camera():
+    return load_config(PROFILE, []).camera
+
+
+def test_a_flight_is_drawn_from_seed_and_index_alone(lim, camera):
+    a = draw_flight(5, 3, lim, camera)
+    assert a == draw_flight(5, 3, lim, camera)  # replay with --only 3 gets the same flight
+    assert a != draw_flight(5, 4, lim, camera)
+    assert a != draw_flight(6, 3, lim, camera)
+
+
+def test_initial_poses_are_inside_x_and_see_the_whole_target(lim, camera):
+    target = np.asarray(load_config(PROFILE, []).target.points_m)
+    for i in range(60):
+        d = draw_flight(11, i, lim, camera)
+        x, y, z = d.position_m
+        # s from the pose, independently of the draw's own s0
+        c, s = math.cos(d.yaw_rad), math.sin(d.yaw_rad)
+        centroid = target.mean(axis=0)
+        s1 = (c * (centroid[0] - x) + s * (centroid[1] - y)) / lim.z_star_m
+        s2 = (-s * (centroid[0] - x) + c * (centroid[1] - y)) / lim.z_star_m
+        s3 = (centroid[2] - z) / lim.z_star_m
+        assert abs(s1) <= lim.s_max[0] and abs(s2) <= lim.s_max[1]
+        assert 0 < s3 <= lim.s_max[2]
+        assert np.allclose((s1, s2, s3), d.s0[:3], atol=1e-3)
+        pixels, depth = project_points(
+            target, d.position_m, quaternion_from_euler(0, 0, d.yaw_rad), camera
+        )
+        assert inside_image(pixels, depth, camera).all()
+        assert 0.0 <= d.latency_s <= 0.08 and 0.0 <= d.drop_probability <= 0.3
+        if d.above_w_bar:
+            assert d.magnitude_m_s2 > lim.w_bar
+        else:
+            assert d.magnitude_m_s2 <= lim.w_bar
+
+
+def test_the_draw_is_accepted_by_the_sitl_profile(lim, camera):
+    for i in range(12):
+        d = draw_flight(CI_SEED, i, lim, camera)
+        args = sitl_args(d)
+        cfg = load_config(PROFILE, [a for a in args if a != "--set"])
+        paper = cfg.scenarios["paper"]
+        assert np.allclose(paper.position_m, d.position_m)
+        assert paper.disturbance.type == d.disturbance["type"]
+        assert math.isclose(cfg.camera.latency_s, d.latency_s)
+
+
+def test_the_ci_draw_covers_every_fault_and_some_flights_above_w_bar(lim, camera):
+    draws = [draw_flight(CI_SEED, i, lim, camera) for i in range(CI_FLIGHTS)]
+    kinds = {f.kind for d in draws for f in d.faults}
+    assert kinds == set(FAULT_KINDS)
+    assert any(d.above_w_bar for d in draws) and not all(d.above_w_bar for d in draws)
+
+
+@pytest.mark.integration
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_small_campaign_has_no_violation_within_w_bar_and_no_hang(tmp_path: Path):
+    cmd = [
+        sys.executable, str(ROOT / "scripts" / "campaign.py"), "--flights", str(CI_FLIGHTS),
+        "--jobs", "2", "--seed", str(CI_SEED), "--out", str(tmp_path),
+    ]  # fmt: skip
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=230)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    last = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert last["flights"] == CI_FLIGHTS
+    report = json.loads((tmp_path / "report.json").read_text())
+    bad = [
+        (r["index"], r["outcome"], r.get("error"), r["replay"])
+        for r in report["flights"]
+        if not r["above_w_bar"] and (r.get("violation") or r.get("hung") or r.get("error"))
+    ]
+    assert not bad, bad
+    assert last["violations"] == 0 and last["hangs"] == 0
+    for png in ("convergence_hist.png", "initial_poses.png", "margins.png"):
+        assert (tmp_path / png).stat().st_size > 1000
+    assert "replay" in (tmp_path / "report.md").read_text() or last["passed"] == CI_FLIGHTS
