@@ -14,6 +14,7 @@ t_converge_s_median, t_converge_s_p95 (and a few more keys).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import json
 import math
@@ -38,6 +39,7 @@ from flightlib import (
     PROFILE,
     ROOT,
     FlightControl,
+    FlightResult,
     _port_free,
     fly,
     transition_time,
@@ -55,6 +57,7 @@ U_TOL = 1e-6  # IPOPT/qpOASES relax bounds by about 2e-8
 POSE_TOL_M = 0.10
 HOLD_MODE = 50593792  # PX4 AUTO_LOITER custom_mode
 OFFBOARD_MODE = 393216
+HANDING_BACK = ("finishing", "aborting", "stopping", "done")
 FAULT_KINDS = ("target_hidden", "link_cut", "companion_killed", "gcs_takeover")
 FAULT_PROBABILITY = {
     "target_hidden": 0.25,
@@ -366,19 +369,21 @@ def failsafe_mask(
     out = np.zeros_like(t, dtype=bool)
     left = np.flatnonzero((mode[:-1] == OFFBOARD_MODE) & (mode[1:] != OFFBOARD_MODE)) + 1
     for i in left:
-        if not lo <= t[i] <= hi:
-            continue
+        if not lo <= t[i] <= hi or states[idx[i]] in HANDING_BACK:
+            continue  # the companion's own hand-back: it still answers for the vehicle
         later = np.flatnonzero(back & (t > t[i]))
         stop = t[later[0]] if len(later) else math.inf
-        out |= (t >= t[i] - loss_s - 0.1) & (t < stop)
+        # Into HOLD: setpoints stopped arriving loss_s earlier. Anything else: the pilot.
+        start = t[i] - loss_s - 0.1 if mode[i] == HOLD_MODE else t[i]
+        out |= (t >= start) & (t < stop)
     return out
 
 
 def _margins(x: np.ndarray, lim: DrawLimits) -> dict[str, float]:
-    if not len(x):
-        return {}
-    margins = np.array((*lim.s_max, 0.5, 0.5, 0.5)) - np.abs(x)
     names = ("s1", "s2", "s3", "s4", "vx", "vy", "vz")
+    if not len(x):
+        return dict.fromkeys(names, math.inf)
+    margins = np.array((*lim.s_max, 0.5, 0.5, 0.5)) - np.abs(x)
     return {n: float(margins[:, i].min()) for i, n in enumerate(names)}
 
 
@@ -438,7 +443,8 @@ def _fault_handled(
         if kill_t is None or len(runs) < 2:
             return False
         t, mode = truth["t"], truth["custom_mode"]
-        held = bool(np.any((t > kill_t) & (t < kill_t + 4.0) & (mode == HOLD_MODE)))
+        # kill_t is the killed run's last flushed tick, up to ~1 s (10 rows) before the kill
+        held = bool(np.any((t > kill_t) & (t < kill_t + 5.0) & (mode == HOLD_MODE)))
         return held and "servoing" in runs[-1]
     if fault == "gcs_takeover":
         if "pilot_took_over" not in seq:
@@ -471,10 +477,18 @@ def judge_flight(res: Any, draw: FlightDraw, record: dict[str, Any], lim: DrawLi
         end = float(logs[-1][-1]["t"])
     conv = transition_time(summary, "converged")
     truth_path = res.out_dir / "truth.csv"
-    if not truth_path.exists() or start is None:
+    truth = {}
+    if truth_path.exists():
+        truth = {k: np.asarray(v) for k, v in read_truth_log(truth_path).items()}
+    if truth and np.any(truth["custom_mode"] == OFFBOARD_MODE):
+        # A killed run's log loses its last unflushed second: OFFBOARD in the truth marks
+        # the first servo start (the companion servoes once OFFBOARD is active) regardless.
+        first = float(truth["t"][truth["custom_mode"] == OFFBOARD_MODE][0])
+        start = first if start is None else min(start, first)
+    if not truth or start is None:
         out.update(error="no truth log or never servoed", passed=False, violation=True)
+        out["outcome"] = "error"
         return out
-    truth = {k: np.asarray(v) for k, v in read_truth_log(truth_path).items()}
     hi = end or float(truth["t"][-1])
     # Every run's states as one step function of sim time; a killed run is "dead" after it.
     steps: list[tuple[float, str]] = []
@@ -512,6 +526,9 @@ def judge_flight(res: Any, draw: FlightDraw, record: dict[str, Any], lim: DrawLi
     s_ok = all(by[n] >= 0.0 for n in ("s1", "s2", "s3", "s4"))
     v_ok = all(by[n] >= -V_TOL for n in ("vx", "vy", "vz"))
     u_ok = all(m >= -U_TOL for m in u_by.values())
+    crossed = [n for n in ("s1", "s2", "s3", "s4") if by[n] < 0.0]
+    crossed += [n for n in ("vx", "vy", "vz") if by[n] < -V_TOL]
+    crossed += [n for n, m in u_by.items() if m < -U_TOL] + ([] if view else ["view"])
     violation = not (s_ok and v_ok and u_ok and view)
     converged = conv is not None
     pose_err = float(np.linalg.norm(pos - goal))
@@ -530,6 +547,7 @@ def judge_flight(res: Any, draw: FlightDraw, record: dict[str, Any], lim: DrawLi
         target_always_in_view=view,
         min_edge_px=round(edge, 2),
         violation=violation,
+        crossed=crossed,
         faults=faults,
         faults_skipped=record.get("skipped", []),
         solve_ms={
@@ -609,9 +627,29 @@ def run_one(
     finally:
         pool.give(n)
     result["wall_s"] = round(time.monotonic() - t0, 2)
+    result["injection"] = record  # what the hook did, for --rejudge
     result["draw"] = asdict(draw)
     result["replay"] = replay_command(draw, out)
     (fdir / "result.json").write_text(json.dumps(result, indent=1))
+    return result
+
+
+def rejudge(fdir: Path, lim: DrawLimits) -> dict[str, Any]:
+    """Judge a flown flight directory again from its logs (after a change to the judging)."""
+    old = json.loads((fdir / "result.json").read_text())
+    draw = FlightDraw(**{**old["draw"], "faults": tuple(Fault(**f) for f in old["draw"]["faults"])})
+    runs = [fdir, *sorted(fdir.glob("run*"), key=lambda p: int(p.name[3:]))]
+    summary_path = runs[-1] / "companion_summary.json"
+    summary = json.loads(summary_path.read_text()) if summary_path.exists() else None
+    res = FlightResult(
+        fdir, None, old.get("hung", False), summary, None, None, old.get("notes", [])
+    )
+    record = old.get("injection") or {
+        "injected": [{"kind": f["kind"]} for f in old.get("faults") or []],
+        "skipped": old.get("faults_skipped", []),
+    }
+    result = judge_flight(res, draw, record, lim)
+    result.update(wall_s=old["wall_s"], injection=record, draw=old["draw"], replay=old["replay"])
     return result
 
 
@@ -631,6 +669,10 @@ def summarise(results: list[dict[str, Any]], wall_s: float, jobs: int) -> dict[s
         }
         for k in FAULT_KINDS
     }
+    crossed: dict[str, int] = {}
+    for r in within:
+        for name in r.get("crossed", []):
+            crossed[name] = crossed.get(name, 0) + 1
     flight_walls = [r["wall_s"] for r in results]
     return {
         "flights": len(results),
@@ -645,6 +687,7 @@ def summarise(results: list[dict[str, Any]], wall_s: float, jobs: int) -> dict[s
         "above_w_bar_passed": sum(r["passed"] for r in above),
         "above_w_bar_violations": sum(bool(r.get("violation")) for r in above),
         "faults": by_kind,
+        "crossed_within_w_bar": crossed,
         "wall_s": round(wall_s, 1),
         "jobs": jobs,
         "wall_s_per_flight": round(statistics.fmean(flight_walls), 2) if results else None,
@@ -725,6 +768,11 @@ def write_plots(results: list[dict[str, Any]], out: Path) -> list[str]:
     return names
 
 
+def _min_v(margins: dict[str, float] | None) -> float | None:
+    vals = [v for k, v in (margins or {}).items() if k.startswith("v") and math.isfinite(v)]
+    return round(min(vals), 3) if vals else None
+
+
 def report_markdown(summary: dict[str, Any], results: list[dict[str, Any]], cmd: str) -> str:
     s = summary
     lines = [
@@ -741,10 +789,16 @@ def report_markdown(summary: dict[str, Any], results: list[dict[str, Any]], cmd:
         f"| hangs | {s['hangs']} |",
         f"| errors | {s['errors']} |",
         f"| t_converge median / p95 (s) | {s['t_converge_s_median']} / {s['t_converge_s_p95']} |",
+        f"| crossings within w_bar, by bound | {s['crossed_within_w_bar'] or 'none'} |",
         f"| above w_bar: passed / violations | {s['above_w_bar_passed']} / "
         f"{s['above_w_bar_violations']} |",
         f"| wall time | {s['wall_s']} s at jobs {s['jobs']}, {s['wall_s_per_flight']} s per "
         f"flight, {s['campaign_wall_s_per_flight']} s of campaign per flight |",
+        "",
+        "Margins are bound - |value| in the truth (velocity bound 0.5 m/s, crossing below "
+        f"-{V_TOL}; inputs below -{U_TOL}) where the companion commands; failsafe windows "
+        "(companion gone or link cut, from COM_OF_LOSS_T before the autopilot left OFFBOARD "
+        "until servoing resumed with the target in view; or a pilot's mode) are reported apart.",
         "",
         "## Faults (injected / handled by the specified failsafe)",
         "",
@@ -758,8 +812,8 @@ def report_markdown(summary: dict[str, Any], results: list[dict[str, Any]], cmd:
         "## Flights",
         "",
         "| # | outcome | w > w_bar | t_conv s | pose err m | min s | min v | min u | edge px |"
-        " faults | solve ms med/p99 | wall s |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        " faults | failsafe s (min v there) | solve ms med/p99 | wall s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
         faults = ", ".join(f"{f['kind']}{'' if f['handled'] else ' (UNHANDLED)'}"
@@ -769,16 +823,25 @@ def report_markdown(summary: dict[str, Any], results: list[dict[str, Any]], cmd:
             f"| {r['index']} | {r['outcome']} | {'yes' if r['above_w_bar'] else ''} | "
             f"{r.get('t_converge_s')} | {r.get('final_pose_error_m')} | {r.get('min_s_margin')} | "
             f"{r.get('min_v_margin')} | {r.get('min_input_margin')} | {r.get('min_edge_px')} | "
-            f"{faults} | {sm.get('median')}/{sm.get('p99')} | {r['wall_s']} |"
+            f"{faults} | {r.get('failsafe_s')} ({_min_v(r.get('failsafe_margin_by'))}) | "
+            f"{sm.get('median')}/{sm.get('p99')} | {r['wall_s']} |"
         )
     bad = [r for r in results if not r["passed"]]
     lines += ["", "## Violations and failures, with their replay commands", ""]
     if not bad:
         lines.append("None.")
     for r in bad:
+        margins = {**(r.get("state_margin_by") or {}), **(r.get("input_margin_by") or {})}
         why = r.get("error") or ", ".join(
-            f"{k}={v}" for k, v in (r.get("state_margin_by") or {}).items() if v < 0
+            f"{k} margin {margins.get(k)}"
+            if k != "view"
+            else f"target left view ({r.get('min_edge_px')} px)"
+            for k in r.get("crossed", [])
         )
+        if r["outcome"] == "fault_unhandled":
+            why = "unhandled: " + ", ".join(f["kind"] for f in r["faults"] if not f["handled"])
+        elif r["outcome"] == "not_converged":
+            why = f"not converged (states {r.get('states')})"
         lines.append(
             f"- flight {r['index']} ({r['outcome']}{', above w_bar' if r['above_w_bar'] else ''})"
             f": {why}  \n  `{r['replay']}`"
@@ -811,9 +874,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--flight-timeout", type=float, default=90.0, help="wall s per flight")
     p.add_argument("--profile", type=Path, default=PROFILE)
     p.add_argument("--yaw-max", type=float, default=0.8, help="|initial yaw| bound (rad)")
+    p.add_argument("--rejudge", action="store_true", help="judge the flights in --out again")
     args = p.parse_args(argv)
 
     lim = limits_from_profile(args.profile, yaw_max_rad=args.yaw_max)
+    if args.rejudge:
+        t0 = time.monotonic()
+        fdirs = sorted(args.out.resolve().glob("flight[0-9]*"))
+        results = [rejudge(d, lim) for d in fdirs if (d / "result.json").exists()]
+        with contextlib.suppress(OSError, ValueError, KeyError):
+            old = json.loads((args.out / "report.json").read_text())["summary"]["wall_s"]
+            t0 -= old  # the campaign's wall time, not the re-judging's
+        return write_report(results, args.out.resolve(), t0, args.jobs, argv)
     camera = load_sitl_config(args.profile).camera
     indices = [args.only] if args.only is not None else list(range(args.flights))
     draws = [draw_flight(args.seed, i, lim, camera) for i in indices]
@@ -830,8 +902,15 @@ def main(argv: list[str] | None = None) -> int:
             results.append(r)
             print(f"flight {r['index']}: {r['outcome']} ({r['wall_s']} s)", flush=True)
             print(progress_line(len(results), len(draws), results, t0), flush=True)
+    return write_report(results, out, t0, args.jobs, argv)
+
+
+def write_report(
+    results: list[dict[str, Any]], out: Path, t0: float, jobs: int, argv: list[str] | None
+) -> int:
+    """report.json, report.md and the plots in ``out``; the summary printed, JSON last."""
     results.sort(key=lambda r: r["index"])
-    summary = summarise(results, time.monotonic() - t0, args.jobs)
+    summary = summarise(results, time.monotonic() - t0, jobs)
     cmd = " ".join(["scripts/campaign.py", *(argv if argv is not None else sys.argv[1:])])
     plots = write_plots(results, out)
     (out / "report.json").write_text(
