@@ -84,8 +84,9 @@ link:
   target_component: 1
   own_component: 191            # MAV_COMP_ID_ONBOARD_COMPUTER
   # `arducopter` mode numbers exist (companion/link/modes.py ArduCopterModes, GUIDED = 4) but
-  # link.autopilot accepts only px4 yet: until it does, mode names are shown in PX4's terms.
-  autopilot: px4
+  # ArduCopter: GUIDED for velocity targets, GUIDED_NOGPS for attitude targets; on connect the
+  # link sets GUID_OPTIONS bit 3 so SET_ATTITUDE_TARGET thrust is thrust, not a climb rate.
+  autopilot: arducopter
   backend: pymavlink             # or mavsdk (MAVSDK 4: no MAVLink signing)
   setpoint_rate_hz: 20.0
   heartbeat_rate_hz: 1.0

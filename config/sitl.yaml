@@ -109,7 +109,7 @@ control:
     max_iter: 15                  # bounded SQP iterations: a late solve is worse than a rougher one
   visibility:                     # keep the target in the *real* image (camera:, target: above)
     enabled: true
-    margin_px: 40                 # full-resolution px (10 px of the 648x486 stream)
+    margin_px: 60                 # full-resolution px (15 px of the 648x486 stream)
   design:
     kappa_fraction: 0.1
     lipschitz_samples: 20000
@@ -123,7 +123,7 @@ link:                             # companion <-> autopilot (companion/link); --
   target_system: 1
   target_component: 1
   own_component: 191              # MAV_COMP_ID_ONBOARD_COMPUTER; own_system null = the vehicle's
-  autopilot: px4
+  autopilot: auto                 # from the HEARTBEAT: px4 or arducopter (sitl --autopilot)
   backend: pymavlink              # or mavsdk (MAVSDK 4: cannot sign, re-sends setpoints itself)
   watchdog_s: 0.3                 # mavsdk: a setpoint not renewed this long (autopilot s) -> hold
   setpoint_rate_hz: 20.0          # rates are Hz of the autopilot's clock

@@ -18,6 +18,7 @@ from typing import Any
 
 import yaml
 
+from sitl.autopilot.personality import AUTOPILOTS
 from sitl.config import SitlConfig, load_sitl_config
 from sitl.schema import ProfileError, build
 from sitl.sim import RunOptions, Simulation
@@ -80,6 +81,12 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="KEY=VALUE",
         help="override a key of the sitl: section, e.g. camera.latency_s=0.05",
     )
+    p.add_argument(
+        "--autopilot",
+        choices=AUTOPILOTS,
+        default="px4",
+        help="autopilot personality: px4, or ardupilot (ArduCopter modes, GUIDED semantics)",
+    )
     p.add_argument("-v", "--verbose", action="store_true")
     return p
 
@@ -126,6 +133,7 @@ def main(argv: list[str] | None = None) -> int:
         truth_rate_hz=args.truth_rate,
         signing_key=key,
         duration_s=args.duration,
+        autopilot=args.autopilot,
     )
     try:
         sim = Simulation(cfg, opts)
@@ -160,6 +168,7 @@ def main(argv: list[str] | None = None) -> int:
             else None
         ),
         "signing": key is not None,
+        "autopilot": args.autopilot,
     }
     print(json.dumps(ready), flush=True)
     try:

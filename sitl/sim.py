@@ -17,8 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sitl.autopilot.autopilot import Autopilot
-from sitl.autopilot.params import DEFAULT_PARAMS, validate_param
+from sitl.autopilot.personality import personality
 from sitl.autopilot.quat import euler_of
 from sitl.camera.info import camera_facts
 from sitl.camera.pinhole import intrinsics, project_points
@@ -50,6 +49,7 @@ class RunOptions:
     truth_rate_hz: float = 50.0
     signing_key: bytes | None = None
     duration_s: float | None = None
+    autopilot: str = "px4"  # personality: "px4" or "ardupilot" (sitl.autopilot.personality)
 
 
 class Simulation:
@@ -73,8 +73,9 @@ class Simulation:
         )
         self.sensors = Sensors(cfg.sensor_noise)
         self.disturbance = make_disturbance(scenario.disturbance or cfg.disturbance)
-        self.params = ParamServer(DEFAULT_PARAMS, validate_param, cfg.params)
-        self.autopilot = Autopilot(cfg.autopilot, cfg.vehicle, self.params.values, self._emit)
+        who = personality(opts.autopilot)
+        self.params = ParamServer(who.params, who.validate, cfg.params, who.bytewise)
+        self.autopilot = who.autopilot(cfg.autopilot, cfg.vehicle, self.params.values, self._emit)
         if scenario.airborne:
             self.autopilot.start_airborne(0.0, scenario.position_m, scenario.yaw_rad)
         self.estimate = self.sensors.measure(self.vehicle)

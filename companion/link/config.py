@@ -62,6 +62,9 @@ class LinkConfig:
     ``offboard_prime_s``: autopilot seconds of streamed setpoints before asking for OFFBOARD.
     ``signing_key_file``: MAVLink 2 signing key (64 hex digits, 32 raw bytes or a passphrase
     whose SHA-256 is the key); null = no signing. ``tlog_path``: telemetry log, null = none.
+    ``autopilot``: ``auto`` (the personality the HEARTBEAT's autopilot field names: PX4 or
+    ArduCopter), ``px4`` or ``arducopter``; with ArduCopter the pymavlink link sets
+    GUID_OPTIONS bit 3 on connect so attitude thrust keeps its meaning (see mavlink_link).
     ``backend``: ``pymavlink`` or ``mavsdk`` (MAVSDK 4, which cannot sign: no signing key).
     ``watchdog_s``: autopilot seconds a setpoint may go unrenewed in OFFBOARD before the mavsdk
     backend replaces it by a hold (MAVSDK re-sends the last setpoint forever by itself).
@@ -75,7 +78,7 @@ class LinkConfig:
     target_component: int = field(default=1, metadata=_system_id())
     own_system: int | None = field(default=None, metadata=_system_id())
     own_component: int = field(default=191, metadata=_system_id())
-    autopilot: Literal["px4"] = "px4"
+    autopilot: Literal["auto", "px4", "arducopter"] = "auto"
     setpoint_rate_hz: float = field(
         default=20.0, metadata=check(lambda v: v >= 20.0, "must be >= 20 (Hz, autopilot clock)")
     )

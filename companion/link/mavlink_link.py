@@ -22,6 +22,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from companion.link import arducopter as ac
 from companion.link.base import TelemetryWaits
 from companion.link.clock import AutopilotClock
 from companion.link.config import LinkConfig
@@ -35,8 +36,8 @@ from companion.link.errors import (
 )
 from companion.link.gcs import named_value_float_message, statustext_messages
 from companion.link.interface import CommandHandler, SentSetpoint, SetpointListener
-from companion.link.modes import FlightMode, modes_for
-from companion.link.setpoints import Setpoint, encode_setpoint
+from companion.link.modes import AutoModes, FlightMode, arducopter, modes_for
+from companion.link.setpoints import AttitudeSetpoint, Setpoint, encode_setpoint
 from companion.link.signing import enable_signing, read_signing_key
 from companion.link.state import AttitudeSink, TelemetryDecoder, VehicleState
 from companion.link.tlog import TlogWriter
@@ -109,6 +110,12 @@ class MavlinkLink(TelemetryWaits):
         self._acks: dict[int, list[asyncio.Future[int]]] = defaultdict(list)
         self._command_locks: dict[int, asyncio.Lock] = defaultdict(asyncio.Lock)
         self._timesync_sent: dict[int, float] = {}
+        self._param_waits: dict[str, list[asyncio.Future[float]]] = defaultdict(list)
+        # ArduCopter: GUID_OPTIONS bit 3 confirmed set (None: not ArduCopter or not tried)
+        self.thrust_is_thrust: bool | None = None
+        # ArduCopter: a GUIDED mode we asked for is on, so the setpoint kind picks the mode
+        self._guided_engaged = False
+        self._guided_switch: asyncio.Task[None] | None = None
         self._changed = asyncio.Event()
         self._kick = asyncio.Event()
         self._opened = False
@@ -191,6 +198,8 @@ class MavlinkLink(TelemetryWaits):
                 continue
             if result != ACCEPTED:
                 log.warning("stream %s at %g Hz refused: %s", name, rate_hz, result_name(result))
+        if arducopter(self.modes) is not None:
+            await self._arducopter_thrust_as_thrust()
         log.info(
             "connected to system %d (%s, %s)",
             self.cfg.target_system,
@@ -299,8 +308,12 @@ class MavlinkLink(TelemetryWaits):
             self._tlog.write(msg.get_msgbuf())
         self._transport.set_peer(addr)
         kind = msg.get_type()
+        if kind == "HEARTBEAT" and isinstance(self.modes, AutoModes):
+            self.modes.select(int(msg.autopilot))  # before the decoder reads the mode
         if kind == "COMMAND_ACK":
             self._on_ack(msg)
+        elif kind == "PARAM_VALUE":
+            self._on_param_value(msg)
         elif kind == "TIMESYNC":
             self._on_timesync(msg, now)
         self._decoder.handle(msg, now)
@@ -314,6 +327,12 @@ class MavlinkLink(TelemetryWaits):
         for fut in self._acks.pop(int(msg.command), []):
             if not fut.done():
                 fut.set_result(int(msg.result))
+
+    def _on_param_value(self, msg: Any) -> None:
+        name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
+        for fut in self._param_waits.pop(name.split("\x00", 1)[0], []):
+            if not fut.done():
+                fut.set_result(float(msg.param_value))
 
     def _on_timesync(self, msg: Any, now: float) -> None:
         if msg.tc1 == 0:
@@ -395,6 +414,7 @@ class MavlinkLink(TelemetryWaits):
         if self._closed or not self._opened:
             raise LinkClosedError("link is not open")
         self._setpoint = sp
+        self._follow_setpoint_kind()
         if not self.streaming:
             self.stream_started_us = self.autopilot_time_us()
             self._send_setpoint()
@@ -405,6 +425,7 @@ class MavlinkLink(TelemetryWaits):
 
     def stop_streaming(self) -> None:
         self._setpoint = None
+        self._guided_engaged = False
         if self._stream_task is not None:
             self._stream_task.cancel()
             self._stream_task = None
@@ -535,7 +556,17 @@ class MavlinkLink(TelemetryWaits):
         await self._wait_armed(False)
 
     async def takeoff(self, altitude_m: float | None = None) -> None:
-        """NAV_TAKEOFF; ``altitude_m`` above home needs HOME_POSITION (param7 is AMSL)."""
+        """NAV_TAKEOFF; ``altitude_m`` above home needs HOME_POSITION (param7 is AMSL).
+
+        ArduCopter: GUIDED first (it takes off in GUIDED only), param7 is the altitude above
+        home, and it stays in GUIDED: the call returns once the climb is done and the vehicle
+        holds in LOITER, so the caller sees what PX4 does (takeoff, then hold).
+        """
+        if arducopter(self.modes) is not None:
+            await self._arducopter_takeoff(
+                ac.DEFAULT_TAKEOFF_M if altitude_m is None else altitude_m
+            )
+            return
         alt_amsl = math.nan
         if altitude_m is not None:
             if self._state.home_amsl_m is None:
@@ -551,10 +582,13 @@ class MavlinkLink(TelemetryWaits):
         await self._command_ok(mavlink.MAV_CMD_NAV_TAKEOFF, nan, 0, 0, nan, nan, nan, alt_amsl)
 
     async def land(self) -> None:
+        self._guided_engaged = False
         nan = math.nan
         await self._command_ok(mavlink.MAV_CMD_NAV_LAND, 0, 0, 0, nan, nan, nan, nan)
 
     async def set_mode(self, mode: FlightMode, wait: bool = True) -> None:
+        if mode is not FlightMode.OFFBOARD:
+            self._guided_engaged = False
         await self._command_ok(mavlink.MAV_CMD_DO_SET_MODE, *self.modes.set_mode_params(mode))
         if wait:
             await self.wait_mode(mode, self.cfg.mode_timeout_s)
@@ -580,7 +614,121 @@ class MavlinkLink(TelemetryWaits):
             await self._wait_for(primed, self.cfg.offboard_prime_s * 2 + 1.0)
         if not self.streaming:
             raise NoSetpointError("setpoint streaming stopped before OFFBOARD was requested")
-        await self.set_mode(FlightMode.OFFBOARD)
+        copter = arducopter(self.modes)
+        if copter is None:
+            await self.set_mode(FlightMode.OFFBOARD)
+            return
+        # ArduCopter: GUIDED takes velocity setpoints, GUIDED_NOGPS attitude ones.
+        attitude = isinstance(self._setpoint, AttitudeSetpoint)
+        if attitude and not self.thrust_is_thrust:
+            raise LinkError(
+                "ArduCopter attitude control needs GUID_OPTIONS bit 3 (thrust as thrust),"
+                " which could not be set: it would read our thrust as a climb rate"
+            )
+        await self._command_ok(mavlink.MAV_CMD_DO_SET_MODE, *copter.offboard_params(attitude))
+        await self.wait_mode(FlightMode.OFFBOARD, self.cfg.mode_timeout_s)
+        self._guided_engaged = True
+
+    def _follow_setpoint_kind(self) -> None:
+        """ArduCopter in a GUIDED mode we asked for: a setpoint of the other kind (attitude vs
+        velocity; the daemon holds with velocity whatever its output) needs the other mode,
+        GUIDED_NOGPS vs GUIDED, which a task owned by the link requests. PX4's OFFBOARD takes
+        both kinds, so nothing is done there."""
+        copter = arducopter(self.modes)
+        if copter is None or not self._guided_engaged:
+            return
+        if self._state.mode is not FlightMode.OFFBOARD:
+            self._guided_engaged = False  # left GUIDED (pilot, failsafe): not ours to undo
+            return
+        attitude = isinstance(self._setpoint, AttitudeSetpoint)
+        params = copter.offboard_params(attitude)
+        if self._state.custom_mode == int(params[1]):
+            return
+        if self._guided_switch is not None and not self._guided_switch.done():
+            return
+        if attitude and not self.thrust_is_thrust:
+            return  # start_offboard refused attitude output already; never fly climb rates
+        self._guided_switch = self._spawn(self._switch_guided(params), "guided-switch")
+
+    async def _switch_guided(self, params: tuple[float, float, float]) -> None:
+        try:
+            await self._command_ok(mavlink.MAV_CMD_DO_SET_MODE, *params)
+            await self._wait_for(
+                lambda: self._state.custom_mode == int(params[1]), self.cfg.mode_timeout_s
+            )
+        except (LinkError, TimeoutError) as exc:
+            # The next setpoint retries; a hold or land asked meanwhile wins anyway.
+            log.warning("switching GUIDED mode to %d: %r", int(params[1]), exc)
+
+    # ------------------------------------------------------------------ parameters
+    async def get_param(self, name: str) -> float:
+        """PARAM_REQUEST_READ; the value of the PARAM_VALUE answer (TimeoutError if none)."""
+        return await self._param_exchange(
+            name,
+            lambda: self._tx.param_request_read_encode(
+                self.cfg.target_system, self.cfg.target_component, name.encode(), -1
+            ),
+        )
+
+    async def set_param(self, name: str, value: float, int32: bool = False) -> float:
+        """PARAM_SET (ArduPilot's float encoding); the value the autopilot answers it holds."""
+        kind = mavlink.MAV_PARAM_TYPE_INT32 if int32 else mavlink.MAV_PARAM_TYPE_REAL32
+        return await self._param_exchange(
+            name,
+            lambda: self._tx.param_set_encode(
+                self.cfg.target_system, self.cfg.target_component, name.encode(), value, kind
+            ),
+        )
+
+    async def _param_exchange(self, name: str, encode: Callable[[], Any]) -> float:
+        loop = asyncio.get_running_loop()
+        for _ in range(self.cfg.command_retries + 1):
+            fut: asyncio.Future[float] = loop.create_future()
+            self._param_waits[name].append(fut)
+            self._send(encode())
+            try:
+                async with asyncio.timeout(self.cfg.command_timeout_s):
+                    return await fut
+            except TimeoutError:
+                continue
+            finally:
+                with contextlib.suppress(ValueError):
+                    self._param_waits[name].remove(fut)
+        raise TimeoutError(f"no PARAM_VALUE for {name}")
+
+    # ------------------------------------------------------------------ ArduCopter
+    async def _arducopter_thrust_as_thrust(self) -> None:
+        """Set GUID_OPTIONS bit 3 so attitude thrust is thrust (companion.link.arducopter)."""
+        try:
+            current = await self.get_param(ac.GUID_OPTIONS)
+            if not ac.thrust_is_thrust(current):
+                current = await self.set_param(
+                    ac.GUID_OPTIONS, float(ac.with_thrust_bit(current)), int32=True
+                )
+        except (TimeoutError, LinkError) as exc:
+            log.warning("GUID_OPTIONS: %s; attitude output will be refused", exc)
+            self.thrust_is_thrust = False
+            return
+        self.thrust_is_thrust = ac.thrust_is_thrust(current)
+        log.info("GUID_OPTIONS = %d (thrust as thrust: %s)", current, self.thrust_is_thrust)
+
+    async def _arducopter_takeoff(self, altitude_m: float) -> None:
+        if self._state.mode is not FlightMode.OFFBOARD:
+            await self.set_mode(FlightMode.OFFBOARD)  # GUIDED
+        nan = math.nan
+        await self._command_ok(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, nan, nan, nan, altitude_m)
+        ground = self._state.position_ned
+
+        def climbed() -> bool:
+            p = self._state.position_ned
+            base = 0.0 if ground is None else ground[2]
+            return p is not None and ac.takeoff_done(base - p[2], altitude_m)
+
+        try:
+            await self._wait_for(climbed, ac.takeoff_wait_s(altitude_m, self.cfg.mode_timeout_s))
+        except TimeoutError:
+            raise LinkError(f"takeoff to {altitude_m:g} m accepted but not reached") from None
+        await self.set_mode(FlightMode.HOLD)  # LOITER: hold, as PX4 does after its takeoff
 
     async def request_message(self, msg_id: int) -> int:
         """MAV_CMD_REQUEST_MESSAGE: the autopilot sends ``msg_id`` once; returns MAV_RESULT."""

@@ -110,8 +110,10 @@ class Px4Modes:
 class ArduCopterModes:
     """ArduCopter: FlightMode <-> ``custom_mode`` number (GUIDED takes our setpoints).
 
-    Only the mode encoding: arming, takeoff in GUIDED and GUIDED_NOGPS attitude control are
-    the ArduPilot personality's job, not yet written.
+    FlightMode.OFFBOARD is GUIDED (4) for velocity setpoints and GUIDED_NOGPS (20) for
+    attitude setpoints (:meth:`offboard_params`); both decode as OFFBOARD, so the supervisor's
+    "left OFFBOARD" check holds for either. Takeoff in GUIDED and the thrust semantics are the
+    link's job (:mod:`companion.link.mavlink_link`).
     """
 
     name: str = "arducopter"
@@ -146,9 +148,59 @@ class ArduCopterModes:
     def set_mode_params(self, mode: FlightMode) -> tuple[float, float, float]:
         return float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(self.modes[mode]), 0.0
 
+    def offboard_params(self, attitude: bool) -> tuple[float, float, float]:
+        """DO_SET_MODE param1..3 for following our setpoints: GUIDED_NOGPS for attitude
+        setpoints (SET_ATTITUDE_TARGET), GUIDED for velocity ones."""
+        number = ARDUCOPTER_GUIDED_NOGPS if attitude else self.modes[FlightMode.OFFBOARD]
+        return float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(number), 0.0
+
+
+ARDUCOPTER_GUIDED_NOGPS = 20
+
+
+class AutoModes:
+    """The personality the HEARTBEAT's ``autopilot`` field names (``link.autopilot: auto``).
+
+    PX4's until :meth:`select` sees MAV_AUTOPILOT_ARDUPILOTMEGA (3); the link calls it on every
+    HEARTBEAT of its autopilot, before the mode is decoded.
+    """
+
+    def __init__(self) -> None:
+        self.inner: Px4Modes | ArduCopterModes = Px4Modes()
+
+    @property
+    def name(self) -> str:
+        return self.inner.name
+
+    def select(self, autopilot_type: int) -> None:
+        """Switch to the personality of HEARTBEAT.autopilot (MAV_AUTOPILOT)."""
+        if autopilot_type == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA:
+            if not isinstance(self.inner, ArduCopterModes):
+                self.inner = ArduCopterModes()
+        elif autopilot_type == mavlink.MAV_AUTOPILOT_PX4 and not isinstance(self.inner, Px4Modes):
+            self.inner = Px4Modes()
+
+    def decode(self, custom_mode: int) -> FlightMode:
+        return self.inner.decode(custom_mode)
+
+    def label(self, custom_mode: int) -> str:
+        return self.inner.label(custom_mode)
+
+    def set_mode_params(self, mode: FlightMode) -> tuple[float, float, float]:
+        return self.inner.set_mode_params(mode)
+
+
+def arducopter(modes: AutopilotModes) -> ArduCopterModes | None:
+    """The ArduCopter personality behind ``modes`` (itself or the one AutoModes selected)."""
+    inner = modes.inner if isinstance(modes, AutoModes) else modes
+    return inner if isinstance(inner, ArduCopterModes) else None
+
 
 def modes_for(autopilot: str) -> AutopilotModes:
-    """The mode personality named in the profile (``link.autopilot``)."""
+    """The mode personality named in the profile (``link.autopilot``; ``auto``: from the
+    HEARTBEAT, see :class:`AutoModes`)."""
+    if autopilot == "auto":
+        return AutoModes()
     if autopilot == "px4":
         return Px4Modes()
     if autopilot == "arducopter":

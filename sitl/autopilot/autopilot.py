@@ -27,6 +27,7 @@ from sitl.autopilot.modes import (
     LANDED_ON_GROUND,
     LANDED_TAKEOFF,
     Px4Mode,
+    decode_custom_mode,
 )
 from sitl.autopilot.offboard import decode_attitude_target, decode_local_ned
 from sitl.autopilot.params import DEFAULT_PARAMS, OBL_LAND, OBL_POSCTL
@@ -60,6 +61,8 @@ BRAKE_ACCEL = 3.0  # m/s^2 assumed for the hold point ahead of a moving vehicle
 
 class Autopilot:
     """PX4-like autopilot of the SITL (see the module docstring for frames and units)."""
+
+    mav_autopilot = 12  # HEARTBEAT.autopilot: MAV_AUTOPILOT_PX4
 
     def __init__(
         self,
@@ -429,6 +432,10 @@ class Autopilot:
 
     def _offboard_streaming(self, t: float) -> bool:
         return self._ob_t is not None and t - self._ob_t <= OFFBOARD_STREAM_S
+
+    def set_custom_mode(self, t: float, custom_mode: int) -> int:
+        """SET_MODE with base_mode CUSTOM_MODE_ENABLED: PX4's main << 16 | sub << 24."""
+        return self.command_set_mode(t, *decode_custom_mode(custom_mode))
 
     def command_set_mode(self, t: float, main: int, sub: int) -> int:
         """MAV_CMD_DO_SET_MODE with PX4's (main, sub) custom mode."""

@@ -22,7 +22,6 @@ from sitl.mavlink.commands import (
     AutopilotCommands,
     Command,
     _as_int,
-    decode_custom_mode,
 )
 from sitl.mavlink.params import ParamServer
 from sitl.mavlink.telemetry import BUILDERS, MSG_ID_TO_NAME, StreamScheduler, WorldView
@@ -271,7 +270,7 @@ class MavlinkEndpoint:
                 self.dropped["rejected SET_POSITION_TARGET_LOCAL_NED"] += 1
         elif kind == "SET_MODE":
             if msg.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-                ap.command_set_mode(t, *decode_custom_mode(msg.custom_mode))
+                ap.set_custom_mode(t, msg.custom_mode)
         elif kind.startswith("PARAM_"):
             mav = link.tx(AUTOPILOT_COMPONENT)
             for reply in self.params.handle(msg, mav, self.statustext):

@@ -1,7 +1,8 @@
 """PX4's PARAM protocol over a live parameter store the autopilot reads every update.
 
 Integer parameters travel byte-wise in the float field, as PX4 sends them (it advertises
-MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE in AUTOPILOT_VERSION).
+MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE in AUTOPILOT_VERSION); with ``bytewise=False``
+they travel as the float of their value, as ArduPilot sends them.
 """
 
 from __future__ import annotations
@@ -34,7 +35,9 @@ class ParamServer:
         defaults: dict[str, tuple[float, str]],
         validate: Callable[[str, float], str | None],
         initial: dict[str, float] | None = None,
+        bytewise: bool = True,
     ) -> None:
+        self.bytewise = bytewise
         self.types = {
             name: (INT32 if kind == "INT32" else REAL32) for name, (_, kind) in defaults.items()
         }
@@ -63,7 +66,7 @@ class ParamServer:
     def encode(self, mav: mavlink.MAVLink, name: str) -> mavlink.MAVLink_param_value_message:
         kind = self.types[name]
         value = self.values[name]
-        wire = int_to_wire(int(value)) if kind == INT32 else value
+        wire = int_to_wire(int(value)) if kind == INT32 and self.bytewise else value
         return mav.param_value_encode(
             name.encode(), wire, kind, len(self.names), self.names.index(name)
         )
@@ -89,7 +92,8 @@ class ParamServer:
                 return []
             value = msg.param_value
             if self.types[name] == INT32:
-                value = float(wire_to_int(value)) if msg.param_type == INT32 else value
+                bytewise = self.bytewise and msg.param_type == INT32
+                value = float(wire_to_int(value)) if bytewise else value
             reason = self.set(name, value)
             if reason:
                 emit(mavlink.MAV_SEVERITY_WARNING, f"Param {name} rejected: {reason}")

@@ -98,10 +98,12 @@ def _us(t: float) -> int:
 
 def build_heartbeat(mav: mavlink.MAVLink, w: WorldView) -> mavlink.MAVLink_message:
     ap = w.autopilot
+    # A personality other than PX4's (sitl.autopilot.ardupilot) brings its own base_mode flags.
+    flags = getattr(ap, "base_mode_flags", None)
     return mav.heartbeat_encode(
         mavlink.MAV_TYPE_QUADROTOR,
-        mavlink.MAV_AUTOPILOT_PX4,
-        base_mode(ap.main_mode, ap.armed),
+        getattr(ap, "mav_autopilot", mavlink.MAV_AUTOPILOT_PX4),
+        base_mode(ap.main_mode, ap.armed) if flags is None else flags,
         ap.custom_mode,
         mavlink.MAV_STATE_ACTIVE if ap.armed else mavlink.MAV_STATE_STANDBY,
     )

@@ -140,8 +140,9 @@ def test_mpegts_stream_through_videocapture(tmp_path: Path):
         sitl_args=("--set", "camera.mpegts_url=udp://127.0.0.1:5700"),
     )
     # The stream's ~0.1 s of encode/decode latency (real time here) tilts the vehicle later
-    # than planned; the target's edge margin is not asserted on this path.
-    assert_converged_safely(res, in_view=False)
+    # than planned: the velocity tolerance is that of degraded sensing, and the target's edge
+    # margin is not asserted on this path.
+    assert_converged_safely(res, in_view=False, v_tol=0.1)
 
 
 def test_gcs_starts_a_waiting_companion_and_sees_its_status(tmp_path: Path):

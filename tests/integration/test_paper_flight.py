@@ -13,7 +13,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from flightcheck import assert_converged_safely
+from flightcheck import V_TOL, assert_converged_safely
 from flightlib import derived_profile, fly
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
@@ -33,4 +33,8 @@ def test_paper_scenario_converges_inside_the_bounds(tmp_path: Path, mode: str):
     # Velocity mode: the autopilot's own velocity loop decides the tilt, so the real-image
     # constraint (planned through the attitude that h implies) does not bind it; the edge
     # margin is asserted in attitude mode only (see the note on issue 5).
-    assert_converged_safely(res, in_view=mode == "attitude")
+    # The lag prediction (servo.*) is tuned on attitude output; through the velocity loop the
+    # overshoot is larger.
+    assert_converged_safely(
+        res, in_view=mode == "attitude", v_tol=V_TOL if mode == "attitude" else 0.1
+    )
