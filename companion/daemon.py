@@ -428,6 +428,9 @@ class Companion:
                 "fallback": result.fallback if result else "",
                 "late": int(late),
                 "frame": feat.frame_number,
+                "x_pred": ";".join(":".join(f"{v:.5g}" for v in xk) for xk in result.x_pred)
+                if result is not None and result.x_pred is not None
+                else "",
                 "points": ";".join(f"{c:.2f}:{r:.2f}" for c, r in feat.points_px)
                 if feat.points_px is not None
                 else "",
@@ -538,6 +541,8 @@ class Companion:
         pos = self.link.state.position_ned
         if pos is not None:
             row["x"], row["y"], row["z"] = pos
+        row["frames_received"] = self.stats.frames
+        row["frames_valid"] = self.stats.frames_valid
         self.flight_log.write(row)
 
     def _finish(self) -> None:

@@ -4,8 +4,10 @@ Columns: ``t`` (s, autopilot time), ``state`` and ``action`` of the supervisor, 
 (features used, after latency prediction), ``vx vy vz`` (m/s, V), ``u1..u4`` (h in m/s^2 V,
 psidot rad/s; empty when not servoing), ``solve_ms``, ``status``, ``iterations``,
 ``in_terminal_set``, ``fallback``, ``late``, ``feature_age_s``, ``frame``, ``roll pitch yaw``
-(rad, attitude at the tick), ``x y z`` (m, NED, the autopilot's position estimate), and
-``points`` (detected pixels of the frame used, "c:r;c:r...").
+(rad, attitude at the tick), ``x y z`` (m, NED, the autopilot's position estimate),
+``frames_received frames_valid`` (running counts), ``x_pred`` (the NMPC's predicted
+trajectory, N+1 states "s1:s2:s3:s4:vx:vy:vz" joined by ";") and ``points`` (detected
+pixels of the frame used, "c:r;c:r...").
 """
 
 from __future__ import annotations
@@ -41,6 +43,12 @@ COLUMNS = (
     "roll",
     "pitch",
     "yaw",
+    "x",
+    "y",
+    "z",
+    "frames_received",
+    "frames_valid",
+    "x_pred",
     "points",
 )
 
