@@ -14,20 +14,47 @@ from collections.abc import Callable
 from typing import Any
 
 from companion.link.clock import AutopilotClock
+from companion.link.config import LinkConfig
 from companion.link.errors import LinkError, ModeTimeoutError
 from companion.link.interface import VehicleLink
 from companion.link.modes import FlightMode
-from companion.link.state import VehicleState
+from companion.link.state import AttitudeSink, VehicleState
 
 log = logging.getLogger("companion.link")
 
 
 class TelemetryWaits(VehicleLink):
-    """Waits on the live state; concrete for every backend."""
+    """The clock, health, sinks, owned tasks and waits on the live state: concrete for every
+    backend (which sets ``cfg``, ``_state``, ``_changed``, ``clock``, ``_sinks``, ``_tasks``)."""
 
+    cfg: LinkConfig
     _state: VehicleState
     _changed: asyncio.Event
     clock: AutopilotClock
+    _sinks: list[AttitudeSink]
+    _tasks: set[asyncio.Task[Any]]
+
+    def autopilot_time_us(self, local_s: float | None = None) -> int | None:
+        return self.clock.estimate(time.monotonic() if local_s is None else local_s)
+
+    def healthy(self) -> bool:
+        """Fresh HEARTBEAT, attitude and velocity, and the autopilot clock's rate measured."""
+        fresh = self._state.healthy(time.monotonic(), self.cfg.telemetry_stale_s)
+        return fresh and self.clock.rate_known
+
+    def add_attitude_sink(self, sink: AttitudeSink) -> None:
+        self._sinks.append(sink)
+
+    def _spawn(self, coro: Any, name: str) -> asyncio.Task[Any]:
+        task = asyncio.get_running_loop().create_task(coro, name=f"link.{name}")
+        self._tasks.add(task)
+        task.add_done_callback(self._task_done)
+        return task
+
+    def _task_done(self, task: asyncio.Task[Any]) -> None:
+        self._tasks.discard(task)
+        if not task.cancelled() and task.exception() is not None:
+            log.error("link task %s failed: %r", task.get_name(), task.exception())
 
     async def _wait_for(self, predicate: Callable[[], bool], timeout_s: float) -> None:
         """Wait (on received messages) until ``predicate()``; TimeoutError after ``timeout_s``."""

@@ -207,31 +207,10 @@ class MavsdkLink(TelemetryWaits):
     def streaming(self) -> bool:
         return self._setpoint is not None
 
-    def autopilot_time_us(self, local_s: float | None = None) -> int | None:
-        return self.clock.estimate(time.monotonic() if local_s is None else local_s)
-
-    def healthy(self) -> bool:
-        """Fresh HEARTBEAT, attitude and velocity, and the autopilot clock's rate measured."""
-        fresh = self._state.healthy(time.monotonic(), self.cfg.telemetry_stale_s)
-        return fresh and self.clock.rate_known
-
-    def add_attitude_sink(self, sink: AttitudeSink) -> None:
-        self._sinks.append(sink)
-
     def add_setpoint_listener(self, listener: SetpointListener) -> None:
         self._listeners.append(listener)
 
     # ------------------------------------------------------------------ lifecycle
-    def _spawn(self, coro: Any, name: str) -> asyncio.Task[Any]:
-        task = asyncio.get_running_loop().create_task(coro, name=f"link.{name}")
-        self._tasks.add(task)
-        task.add_done_callback(self._task_done)
-        return task
-
-    def _task_done(self, task: asyncio.Task[Any]) -> None:
-        self._tasks.discard(task)
-        if not task.cancelled() and task.exception() is not None:
-            log.error("link task %s failed: %r", task.get_name(), task.exception())
 
     async def _call(self, what: str, coro: Any, timeout_s: float | None = None) -> Any:
         """Await one MAVSDK call under a local timeout (s); CommandTimeoutError names ``what``."""
