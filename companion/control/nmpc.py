@@ -335,6 +335,29 @@ def _quiet_stdout() -> Iterator[None]:
         os.close(devnull)
 
 
+def _buffers(problem: _Problem) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """The solver's argument (initial guess, bounds, multipliers) and result arrays, reused
+    every solve."""
+    lay = problem.layout
+    args = {
+        "x0": np.zeros(lay.nw),
+        "lbx": problem.lbw.copy(),
+        "ubx": problem.ubw.copy(),
+        "lbg": problem.lbg.copy(),
+        "ubg": problem.ubg.copy(),
+        "lam_x0": np.zeros(lay.nw),
+        "lam_g0": np.zeros(lay.ng),
+    }
+    res = {
+        "x": np.zeros(lay.nw),
+        "f": np.zeros(1),
+        "g": np.zeros(lay.ng),
+        "lam_x": np.zeros(lay.nw),
+        "lam_g": np.zeros(lay.ng),
+    }
+    return args, res
+
+
 class _NlpsolBackend:
     """An nlpsol Function called through ``Function.buffer`` (about 1 us of call overhead)."""
 
@@ -351,25 +374,9 @@ class _NlpsolBackend:
                     solver = ca.nlpsol(name, plugin, str(lib), opts)
                 self.compiled = True
         self.solver = solver
-        lay = problem.layout
-        self.args = {
-            "x0": np.zeros(lay.nw),
-            "p": np.zeros(0),
-            "lbx": problem.lbw.copy(),
-            "ubx": problem.ubw.copy(),
-            "lbg": problem.lbg.copy(),
-            "ubg": problem.ubg.copy(),
-            "lam_x0": np.zeros(lay.nw),
-            "lam_g0": np.zeros(lay.ng),
-        }
-        self.res = {
-            "x": np.zeros(lay.nw),
-            "f": np.zeros(1),
-            "g": np.zeros(lay.ng),
-            "lam_x": np.zeros(lay.nw),
-            "lam_g": np.zeros(lay.ng),
-            "lam_p": np.zeros(0),
-        }
+        self.args, self.res = _buffers(problem)
+        self.args["p"] = np.zeros(0)
+        self.res["lam_p"] = np.zeros(0)
         self.buf, self.trigger = solver.buffer()
         for i, key in enumerate(solver.name_in()):
             self.buf.set_arg(i, memoryview(self.args[key]))
@@ -413,22 +420,7 @@ class _OptiBackend:
             self.opti.subject_to(gw[ineq.tolist()] <= problem.ubg[ineq])
         # Output options only: the algorithm runs at IPOPT's defaults.
         self.opti.solver("ipopt", {"print_time": False}, {"print_level": 0, "sb": "yes"})
-        self.args = {
-            "x0": np.zeros(lay.nw),
-            "lbx": problem.lbw.copy(),
-            "ubx": problem.ubw.copy(),
-            "lbg": problem.lbg.copy(),
-            "ubg": problem.ubg.copy(),
-            "lam_x0": np.zeros(lay.nw),
-            "lam_g0": np.zeros(lay.ng),
-        }
-        self.res = {
-            "x": np.zeros(lay.nw),
-            "f": np.zeros(1),
-            "g": np.zeros(lay.ng),
-            "lam_x": np.zeros(lay.nw),
-            "lam_g": np.zeros(lay.ng),
-        }
+        self.args, self.res = _buffers(problem)
         self._gfun = gfun
         self.compiled = False
         self.label = "opti/ipopt"

@@ -15,7 +15,7 @@ from typing import Any
 
 from companion.link.clock import AutopilotClock
 from companion.link.config import LinkConfig
-from companion.link.errors import LinkError, ModeTimeoutError
+from companion.link.errors import ConnectTimeoutError, LinkError, ModeTimeoutError
 from companion.link.interface import VehicleLink
 from companion.link.modes import FlightMode
 from companion.link.state import AttitudeSink, VehicleState
@@ -68,6 +68,20 @@ class TelemetryWaits(VehicleLink):
                 # Also re-check periodically: the predicate may depend on local time.
                 async with asyncio.timeout(min(left, 0.1)):
                     await self._changed.wait()
+
+    async def _wait_first_heartbeat(self, where: str) -> None:
+        """Wait for the autopilot's first HEARTBEAT; ConnectTimeoutError naming ``where``."""
+        try:
+            await self._wait_for(
+                lambda: self._state.last_heartbeat_local_s is not None,
+                self.cfg.connect_timeout_s,
+            )
+        except TimeoutError:
+            raise ConnectTimeoutError(
+                f"no HEARTBEAT from system {self.cfg.target_system} component"
+                f" {self.cfg.target_component} on {where} within"
+                f" {self.cfg.connect_timeout_s:g} s"
+            ) from None
 
     async def wait_healthy(self, timeout_s: float) -> None:
         try:

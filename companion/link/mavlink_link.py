@@ -29,7 +29,6 @@ from companion.link.config import LinkConfig
 from companion.link.errors import (
     CommandRejectedError,
     CommandTimeoutError,
-    ConnectTimeoutError,
     LinkClosedError,
     LinkError,
     NoSetpointError,
@@ -157,17 +156,7 @@ class MavlinkLink(TelemetryWaits):
         A stream the autopilot refuses is logged, not fatal (telemetry health tells later).
         """
         await self.open()
-        try:
-            await self._wait_for(
-                lambda: self._state.last_heartbeat_local_s is not None,
-                self.cfg.connect_timeout_s,
-            )
-        except TimeoutError:
-            raise ConnectTimeoutError(
-                f"no HEARTBEAT from system {self.cfg.target_system} component"
-                f" {self.cfg.target_component} on {self.cfg.url} within"
-                f" {self.cfg.connect_timeout_s:g} s"
-            ) from None
+        await self._wait_first_heartbeat(str(self.cfg.url))
         for name, rate_hz in self.cfg.stream_rates_hz.items():
             msg_id = getattr(mavlink, f"MAVLINK_MSG_ID_{name}")
             try:

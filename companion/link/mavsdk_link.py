@@ -263,17 +263,7 @@ class MavsdkLink(TelemetryWaits):
         self._spawn(self._homes(), "home")
         self._sender_task = self._spawn(self._sender(), "setpoints")
         self._spawn(self._watchdog(), "watchdog")
-        try:
-            await self._wait_for(
-                lambda: self._state.last_heartbeat_local_s is not None,
-                self.cfg.connect_timeout_s,
-            )
-        except TimeoutError:
-            raise ConnectTimeoutError(
-                f"no HEARTBEAT from system {self.cfg.target_system} component"
-                f" {self.cfg.target_component} on {self.url} within"
-                f" {self.cfg.connect_timeout_s:g} s"
-            ) from None
+        await self._wait_first_heartbeat(str(self.url))
         for name, rate_hz in self.cfg.stream_rates_hz.items():
             msg_id = getattr(mavlink, f"MAVLINK_MSG_ID_{name}")
             interval_us = -1.0 if rate_hz <= 0 else 1e6 / rate_hz
