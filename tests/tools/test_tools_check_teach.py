@@ -119,7 +119,16 @@ def test_check_through_a_video_stream_as_on_hardware(tmp_path: Path, capsys) -> 
     profile.write_text(yaml.safe_dump(doc))
     mpegts = "camera.mpegts_url=udp://127.0.0.1:5700?pkt_size=1316"
     with running_sitl("--set", mpegts, scenario="desired", speed=1.0) as s:
-        argv = ["--profile", str(profile), "--instance", str(s.instance), "--duration", "2"]
+        argv = [
+            "--profile",
+            str(profile),
+            "--instance",
+            str(s.instance),
+            "--duration",
+            "2",
+            "--timeout",
+            "20",
+        ]  # FFmpeg may take seconds to lock onto the stream
         code = check_main(argv)
     report = _last_json(capsys)
     assert code == 0, report
