@@ -38,9 +38,10 @@ from companion.link.setpoints import Setpoint, hold_velocity
 from companion.profile import Profile
 from companion.rotations import yaw_of
 from companion.servo import (
+    VerticalLag,
     measured_accel_v,
     predict_features,
-    predict_lagged,
+    predict_settled,
     setpoint_for,
     state_vector,
 )
@@ -126,6 +127,7 @@ class Companion:
         self._feature_event = asyncio.Event()
         self._last_frame_number: int | None = None
         self._last_u = np.zeros(4)
+        self._vertical = VerticalLag(profile.servo.thrust_lag_s)
         self._last_result: SolveResult | None = None
         self._solving: asyncio.Future[SolveResult] | None = None
         self._last_result_us = 0
@@ -209,6 +211,7 @@ class Companion:
                 self._solver_pool.submit(self.nmpc.reset)
             self._last_result = None
             self._last_u = np.zeros(4)
+            self._vertical.reset()
             if self._follower is not None:
                 self._follower.cancel()
                 self._follower = None
@@ -368,15 +371,17 @@ class Companion:
             self.link.set_setpoint(self._hold_setpoint())
             return
         yaw = yaw_of(st.attitude.q)
-        x = state_vector(feat.s, st.velocity_ned, yaw)
+        x = x_measured = state_vector(feat.s, st.velocity_ned, yaw)
         cfg = self.profile
         if cfg.servo.predict_latency:
             z = cfg.desired.height_m
             x = predict_features(x, self._last_u, (now_us - feat.capture_time_us) / 1e6, z)
-            h_now = measured_accel_v(st.attitude.q, yaw, thrust_per_mass(self._last_u))
-            x = predict_lagged(
-                x, self._last_u, h_now, cfg.servo.actuation_delay_s, cfg.servo.attitude_lag_s, z
-            )
+            sv = cfg.servo
+            a_now = measured_accel_v(st.attitude.q, yaw, thrust_per_mass(self._last_u))
+            a_now[2] = self._vertical.at(now_us)
+            tau = np.array([sv.attitude_lag_s, sv.attitude_lag_s, sv.thrust_lag_s])
+            v_age_s = (now_us - (st.velocity_time_us or now_us)) / 1e6
+            x = predict_settled(x, self._last_u, a_now, tau, sv.actuation_delay_s, z, v_age_s)
         result, late = await self._solve(x, now_us)
         if result is not None:
             st_ = self.stats
@@ -393,9 +398,10 @@ class Companion:
             u = result.u
             self._last_result = result
             self._last_result_us = now_us
-        self._last_u = np.asarray(u, dtype=float)
-        out = cfg.control.output
-        sp = setpoint_for(u, x, yaw, out.mode, cfg.control.delta_s, out.hover_thrust)
+        self._apply_input(now_us, u)
+        # A velocity target starts from the measured velocity: the autopilot's velocity loop
+        # closes on that, not on the NMPC's lag-settled one.
+        sp = self._setpoint(u, x_measured, yaw)
         if feat.frame_number != self._last_solved_frame:  # a fresh frame, not a re-used one
             self._pending_latency = feat.capture_time_us
             self._last_solved_frame = feat.frame_number
@@ -475,7 +481,6 @@ class Companion:
         that comes late (a slow frame) must not stretch it."""
         gen = self._plan_gen
         delta_us = self.profile.control.delta_s * 1e6
-        out = self.profile.control.output
         for k in range(1, u_pred.shape[0]):
             while (now := self.link.autopilot_time_us()) is not None and now < t0_us + k * delta_us:
                 left_s = (t0_us + k * delta_us - now) / 1e6 / max(self.link.clock.rate, 1e-3)
@@ -488,10 +493,20 @@ class Companion:
             yaw = yaw_of(st.attitude.q)
             x = state_vector(self._feature.s, st.velocity_ned, yaw)
             u = np.asarray(u_pred[k], dtype=float)
-            self._last_u = u
-            self.link.set_setpoint(
-                setpoint_for(u, x, yaw, out.mode, self.profile.control.delta_s, out.hover_thrust)
-            )
+            self._apply_input(t0_us + int(k * delta_us), u)
+            self.link.set_setpoint(self._setpoint(u, x, yaw))
+
+    def _apply_input(self, t_us: int, u: np.ndarray) -> None:
+        """``u`` is what the vehicle is commanded from ``t_us`` (autopilot time) on."""
+        self._last_u = np.asarray(u, dtype=float)
+        self._vertical.command(t_us, float(self._last_u[2]))
+
+    def _setpoint(self, u: np.ndarray, x: np.ndarray, yaw: float) -> Setpoint:
+        """The link setpoint of input ``u`` in the profile's output mode; a velocity target is
+        capped at the NMPC's own velocity bound."""
+        c = self.profile.control
+        v_max = np.asarray(c.bounds.v_max, dtype=float)
+        return setpoint_for(u, x, yaw, c.output.mode, c.delta_s, c.output.hover_thrust, v_max)
 
     def _plan_input(self, x: np.ndarray, now_us: int) -> np.ndarray:
         """The last plan's input for now (its step k = time since it was made / delta), else

@@ -28,12 +28,14 @@ class ServoConfig:
     """Profile section ``servo``: the control loop around the NMPC.
 
     ``predict_latency``: propagate s from the frame's capture time to the solve time with the
-    model and the last applied input. ``actuation_delay_s``: also propagate the horizontal
-    state (s1, s2, vx, vy) this far ahead, the horizontal acceleration relaxing from the one
-    the measured attitude gives to the commanded one with time constant ``attitude_lag_s``:
-    a tilt takes the attitude loop that long, so the NMPC plans from where the vehicle will be
-    when its new command acts. ``thrust_delay_s``: (s3, vz) are taken that far ahead (the
-    motors' and the velocity estimate's lag).
+    model and the last applied input; then hand the NMPC the state in the coordinates where
+    the inner loops' lags are settled, ``actuation_delay_s`` ahead
+    (:func:`companion.servo.predict_settled`): the NMPC plans from where the vehicle will be
+    when its new command acts, counting the velocity still stored in the tilt and the thrust.
+    ``attitude_lag_s``: time constant of the horizontal acceleration (the attitude loop's
+    mean delay); ``thrust_lag_s``: of the vertical one (the motors, and in velocity output the
+    autopilot's vertical velocity loop); ``actuation_delay_s``: the pure delay before a new
+    command acts (solve and transport).
     ``late_fraction``: a solve that takes longer than this fraction of delta (autopilot time)
     is late; the previous plan's next input is used.
     ``status_rate_hz``: NAMED_VALUE_FLOAT / log rate to the GCS.
@@ -42,7 +44,7 @@ class ServoConfig:
     predict_latency: bool = True
     actuation_delay_s: float = field(default=0.0, metadata=non_negative())
     attitude_lag_s: float = field(default=0.06, metadata=non_negative())
-    thrust_delay_s: float = field(default=0.0, metadata=non_negative())
+    thrust_lag_s: float = field(default=0.0, metadata=non_negative())
     late_fraction: float = field(default=0.5, metadata=non_negative())
     status_rate_hz: float = field(default=2.0, metadata=non_negative())
 

@@ -9,7 +9,7 @@ import math
 
 import numpy as np
 
-from companion.control.model import step_numpy
+from companion.control.model import f_numpy, step_numpy
 from companion.control.setpoints import attitude_target, rz, velocity_target
 from companion.link.setpoints import AttitudeSetpoint, Setpoint, VelocitySetpoint
 
@@ -31,7 +31,6 @@ def predict_features(x: np.ndarray, u: np.ndarray, dt_s: float, z_star: float) -
     return np.concatenate([ahead[:4], x[4:]])
 
 
-HORIZONTAL = [0, 1, 4, 5]  # s1, s2, vx, vy: what a horizontal acceleration (a tilt) changes
 G = 9.8
 
 
@@ -45,38 +44,67 @@ def measured_accel_v(
     return np.array([0.0, 0.0, G]) - (rz(yaw).T @ bz) * thrust_per_mass
 
 
-def predict_lagged(
+class VerticalLag:
+    """Internal model of the vertical acceleration the vehicle delivers (m/s^2, V z): the
+    commanded h3 through a first-order lag of ``tau_s`` (motors, and in velocity output the
+    autopilot's vertical velocity loop). Nothing measures it directly (the velocity estimate
+    would have to be differentiated), so the commands it was given are replayed."""
+
+    def __init__(self, tau_s: float) -> None:
+        self.tau_s = tau_s
+        self._value = 0.0
+        self._command = 0.0
+        self._t_us: int | None = None
+
+    def reset(self) -> None:
+        """At rest (hover): no vertical acceleration, nothing commanded."""
+        self._value, self._command, self._t_us = 0.0, 0.0, None
+
+    def at(self, t_us: int) -> float:
+        """The modelled acceleration at autopilot time ``t_us`` (us)."""
+        if self._t_us is None or self.tau_s <= 0.0:
+            return self._command
+        dt_s = max(t_us - self._t_us, 0) / 1e6
+        return self._command + (self._value - self._command) * math.exp(-dt_s / self.tau_s)
+
+    def command(self, t_us: int, h3: float) -> None:
+        """A new commanded h3 (m/s^2, V z) takes over at ``t_us``."""
+        self._value = self.at(t_us)
+        self._command, self._t_us = float(h3), t_us
+
+
+def predict_settled(
     x: np.ndarray,
     u: np.ndarray,
-    h_now: np.ndarray,
+    a_now: np.ndarray,
+    tau_s: np.ndarray,
     dt_s: float,
-    tau_s: float,
     z_star: float,
-    vertical_dt_s: float = 0.0,
-    steps: int = 8,
+    velocity_age_s: float = 0.0,
 ) -> np.ndarray:
-    """x with its horizontal part (s1, s2, vx, vy) propagated ``dt_s`` seconds while the
-    horizontal acceleration relaxes from the measured ``h_now`` to the commanded ``u[:2]`` with
-    time constant ``tau_s``: a new tilt takes the attitude loop that long, so this is where the
-    vehicle will be when a new command starts to act. The vertical acceleration is thrust,
-    which acts within the motors' lag: (s3, vz) are taken only ``vertical_dt_s`` ahead."""
-    if dt_s <= 0.0:
-        return x
-    ds = dt_s / steps
-    uu = np.array(u, dtype=float)
-    ahead = np.array(x, dtype=float)
-    for i in range(steps):
-        lag = math.exp(-(i + 0.5) * ds / tau_s) if tau_s > 0 else 0.0
-        uu[:2] = u[:2] + (h_now[:2] - u[:2]) * lag
-        ahead = step_numpy(ahead, uu, z_star, ds, 1)
-    out = np.array(x, dtype=float)
-    out[HORIZONTAL] = ahead[HORIZONTAL]
-    if vertical_dt_s > 0.0:
-        up = step_numpy(
-            np.array(x, dtype=float), np.asarray(u, dtype=float), z_star, vertical_dt_s, 1
-        )
-        out[[2, 6]] = up[[2, 6]]
-    return out
+    """The NMPC's initial state: x in the inner loops' *settled* coordinates, ``dt_s``
+    seconds ahead under the last input ``u``.
+
+    The inner loops make each axis of the acceleration a follow the commanded h with a lag of
+    time constant ``tau_s`` (s, per V axis; a' = (h - a)/tau). Then W = v + tau a and
+    P = p + tau v obey P' = W, W' = h exactly: the NMPC's own model, with no lag. Handing the
+    NMPC (P, W) instead of the measured (p, v) makes its prediction exact for such loops, and
+    the true velocity, a first-order low pass of W, never leaves a bound that W keeps. Without
+    it the NMPC sees v, not the tau a still stored in the tilt and the thrust, and overshoots
+    every velocity bound by that much. ``a_now`` (m/s^2, V): the acceleration now (from the
+    measured attitude horizontally, :class:`VerticalLag` vertically); s1, s2, s3 lead by
+    tau s' (s' from the model at ``a_now``). ``velocity_age_s``: how old the measured velocity
+    is (the telemetry's own timestamp); it is brought up to now with the same acceleration.
+    ``dt_s``: the pure delay before a new command acts (solve and transport).
+    """
+    u = np.asarray(u, dtype=float)
+    tau = np.asarray(tau_s, dtype=float)
+    lead = np.array(x, dtype=float)
+    u_now = np.array([a_now[0], a_now[1], a_now[2], u[3]], dtype=float)
+    rate = f_numpy(lead, u_now, z_star)
+    lead[:3] += tau * rate[:3]
+    lead[4:] += (tau + max(velocity_age_s, 0.0)) * rate[4:]
+    return step_numpy(lead, u, z_star, dt_s, 2) if dt_s > 0.0 else lead
 
 
 def setpoint_for(
@@ -86,13 +114,15 @@ def setpoint_for(
     mode: str,
     delta_s: float,
     hover_thrust: float,
+    v_max: np.ndarray | None = None,
 ) -> Setpoint:
-    """The link setpoint of NMPC input u = (h (m/s^2, V), psidot (rad/s)) (SPEC.md section 4)."""
+    """The link setpoint of NMPC input u = (h (m/s^2, V), psidot (rad/s)) (SPEC.md section 4);
+    ``v_max`` (m/s, V) caps a velocity target (:func:`velocity_target`)."""
     h, psidot = np.asarray(u[:3], dtype=float), float(u[3])
     if mode == "attitude":
         a = attitude_target(h, psidot, yaw, delta_s, hover_thrust)
         return AttitudeSetpoint(a.q, a.yaw_rate, a.thrust_normalized)
-    v = velocity_target(h, psidot, yaw, x[4:7], delta_s)
+    v = velocity_target(h, psidot, yaw, x[4:7], delta_s, v_max)
     return VelocitySetpoint(
         tuple(float(c) for c in v.v_ned),  # type: ignore[arg-type]
         tuple(float(c) for c in v.accel_ned),  # type: ignore[arg-type]

@@ -116,6 +116,8 @@ supervisor:
 
 servo:
   predict_latency: true
-  actuation_delay_s: 0.0        # CALIBRATE: lag of the velocity loop before h shows
+  actuation_delay_s: 0.01       # CALIBRATE: pure delay before a command acts (solve, link)
+  attitude_lag_s: 0.10          # CALIBRATE: mean delay of a tilt step (commanded -> ATTITUDE)
+  thrust_lag_s: 0.05            # CALIBRATE: time constant of the vertical acceleration
   late_fraction: 0.5
   status_rate_hz: 2.0

@@ -158,8 +158,8 @@ supervisor:                       # times are seconds of the autopilot's clock
 
 servo:
   predict_latency: true           # propagate s from capture time to solve time
-  actuation_delay_s: 0.1          # ... and (s1, s2, vx, vy) over the attitude loop's lag,
-  attitude_lag_s: 0.05            # the tilt relaxing to the new command with this constant,
-  thrust_delay_s: 0.05            # and (s3, vz) over the motors' and the estimate's lag
+  actuation_delay_s: 0.01         # ... and the state over the delay before a command acts,
+  attitude_lag_s: 0.10            # in coordinates where the tilt's lag (mean delay of the
+  thrust_lag_s: 0.05              # attitude loop's step response) and the thrust's are settled
   late_fraction: 0.5              # a solve slower than this fraction of delta is late
   status_rate_hz: 2.0

@@ -4,14 +4,15 @@ from __future__ import annotations
 
 from typing import Any
 
-# The SITL's attitude loop (10-90 % rise 0.14 s) is not in the NMPC's model, whose
-# acceleration is instant; the companion flies a 0.45 m/s bound and predicts over the lag, and
-# the truth has stayed within 0.5 m/s plus this (see the note on issue 5).
-V_TOL = 0.06
+# The bound on every true velocity is the paper's 0.5 m/s, exactly: the companion flies a
+# 0.45 m/s bound in coordinates where the attitude loop's lag is settled
+# (companion.servo.predict_settled). Tests of faults that leave the vehicle uncommanded (a
+# cut link) pass a tolerance of their own.
+V_TOL = 0.0
 
 
 def assert_converged_safely(res: Any, in_view: bool = True, v_tol: float = V_TOL) -> None:
-    """Converged near the desired pose, features inside X, velocities within 0.5 + V_TOL,
+    """Converged near the desired pose, features inside X, velocities within 0.5 (+ ``v_tol``),
     commands inside U and (unless ``in_view`` is off) the whole target in the image."""
     assert not res.hung, res.notes
     v = res.verdict

@@ -93,15 +93,33 @@ def attitude_target(
 
 
 def velocity_target(
-    h: np.ndarray, psidot: float, psi: float, v_v: np.ndarray, delta: float
+    h: np.ndarray,
+    psidot: float,
+    psi: float,
+    v_v: np.ndarray,
+    delta: float,
+    v_max: np.ndarray | None = None,
 ) -> VelocityTarget:
     """Velocity form: ``v_d^v = v^v + f_v(v^v, h, psidot) delta`` sent as ``Rz(psi) v_d^v`` with
-    feed-forward ``Rz(psi) h`` (NED)."""
+    feed-forward ``Rz(psi) h`` (NED).
+
+    With ``v_max`` (m/s, V, per axis) each axis of ``v_d^v`` is clipped to ``+-v_max`` and, on a
+    clipped axis, a feed-forward pushing further out is dropped: the autopilot's velocity loop
+    adds its own gain on ``v_d - v`` to the feed-forward, so it would otherwise fly past the
+    bound the NMPC planned to.
+    """
     h = np.asarray(h, dtype=float)
     v = np.asarray(v_v, dtype=float)
     f_v = np.array([psidot * v[1] + h[0], -psidot * v[0] + h[1], h[2]])
+    v_d = v + f_v * delta
+    ff = h.copy()
+    if v_max is not None:
+        lim = np.asarray(v_max, dtype=float)
+        clipped = np.abs(v_d) > lim
+        v_d = np.clip(v_d, -lim, lim)
+        ff[clipped & (np.sign(ff) == np.sign(v_d))] = 0.0
     R = rz(psi)
-    return VelocityTarget(v_ned=R @ (v + f_v * delta), accel_ned=R @ h, yaw_rate=float(psidot))
+    return VelocityTarget(v_ned=R @ v_d, accel_ned=R @ ff, yaw_rate=float(psidot))
 
 
 # ------------------------------------------------------------------ inverses (for tests, logs)

@@ -114,7 +114,7 @@ def test_frame_drops_and_latency(tmp_path: Path):
         sitl_args=("--set", "camera.drop_probability=0.3", "--set", "camera.latency_s=0.05"),
     )
     # A third of the frames lost and 50 ms late: the servo flies on older features.
-    assert_converged_safely(res, v_tol=0.1)
+    assert_converged_safely(res)
     assert res.companion["frames_dropped"] > 0
 
 

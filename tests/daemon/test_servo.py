@@ -1,0 +1,94 @@
+"""The pure servo step: the NMPC's initial state in the inner loops' settled coordinates."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from companion.servo import VerticalLag, predict_settled
+
+Z_STAR = 1.0
+TAU = np.array([0.1, 0.1, 0.05])
+
+
+def lagged_flight(
+    p: np.ndarray, v: np.ndarray, a: np.ndarray, commands: list[np.ndarray], dt: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The true vehicle: each command held ``dt``; the acceleration follows it with TAU."""
+    n = 2000
+    h = dt / n
+    for c in commands:
+        for _ in range(n):
+            a = a + (c - a) * (1.0 - np.exp(-h / TAU))
+            v = v + a * h
+            p = p + v * h
+    return p, v, a
+
+
+def nmpc_state(p: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """x of a vehicle at p (m, V, relative to above the target) with no yaw: s1 = -p/z*."""
+    return np.array([-p[0] / Z_STAR, -p[1] / Z_STAR, -p[2] / Z_STAR, 0.0, *v])
+
+
+def test_the_settled_state_follows_the_nmpcs_model_exactly():
+    rng = np.random.default_rng(3)
+    p0 = np.array([-1.0, -0.6, -3.0])
+    v0 = rng.uniform(-0.4, 0.4, 3)
+    a0 = rng.uniform(-1.5, 1.5, 3)
+    commands = [rng.uniform(-1.5, 1.5, 3) for _ in range(4)]
+    u0 = np.append(commands[0], 0.0)
+    # The settled state now, handed on under the first command for one step ...
+    start = predict_settled(nmpc_state(p0, v0), u0, a0, TAU, 0.1, Z_STAR)
+    x = start
+    for c in commands[1:]:
+        x = predict_settled(x, np.append(c, 0.0), np.append(c, 0.0)[:3], 0 * TAU, 0.1, Z_STAR)
+    # ... equals the true vehicle's settled state (p + tau v, v + tau a) after all of them.
+    p, v, a = lagged_flight(p0, v0, a0, commands, 0.1)
+    settled = nmpc_state(p + TAU * v, v + TAU * a)
+    np.testing.assert_allclose(x, settled, atol=2e-4)
+    # Without the lag taken into account the prediction misses by tau * a.
+    naive = nmpc_state(p0, v0)
+    for c in commands:
+        naive = predict_settled(naive, np.append(c, 0.0), c, 0 * TAU, 0.1, Z_STAR)
+    assert np.max(np.abs(naive[4:] - v)) > 0.02
+
+
+def test_a_bound_kept_by_the_settled_velocity_holds_for_the_true_one():
+    rng = np.random.default_rng(5)
+    w = np.clip(np.cumsum(rng.normal(0.0, 0.2, 4000)), -0.45, 0.45)  # bang-bang-ish at +-0.45
+    v, worst = 0.0, 0.0
+    for wk in w:
+        v += (wk - v) * (1.0 - math.exp(-0.005 / 0.1))  # v is the low pass of W
+        worst = max(worst, abs(v))
+    assert worst <= 0.45 + 1e-12
+    assert worst > 0.4  # the bound was actually approached
+
+
+def test_the_velocity_age_is_made_up_with_the_acceleration():
+    x = nmpc_state(np.zeros(3), np.array([0.2, 0.0, 0.0]))
+    a = np.array([1.0, 0.0, 0.0])
+    u = np.array([1.0, 0.0, 0.0, 0.0])
+    fresh = predict_settled(x, u, a, TAU, 0.0, Z_STAR)
+    old = predict_settled(x, u, a, TAU, 0.0, Z_STAR, velocity_age_s=0.02)
+    assert old[4] - fresh[4] == pytest.approx(0.02)
+    assert fresh[4] == pytest.approx(0.2 + 0.1 * 1.0)
+    assert fresh[0] == pytest.approx(-0.1 * 0.2 / Z_STAR)  # s1 leads by tau s1'
+
+
+def test_vertical_lag_replays_the_commands_through_a_first_order_lag():
+    lag = VerticalLag(0.05)
+    assert lag.at(0) == 0.0
+    lag.command(0, 2.0)
+    assert lag.at(0) == pytest.approx(0.0)
+    assert lag.at(50_000) == pytest.approx(2.0 * (1 - math.exp(-1)))
+    lag.command(50_000, -1.0)
+    mid = 2.0 * (1 - math.exp(-1))
+    assert lag.at(100_000) == pytest.approx(-1.0 + (mid + 1.0) * math.exp(-1))
+    assert lag.at(10_000_000) == pytest.approx(-1.0)
+    lag.reset()
+    assert lag.at(200_000) == 0.0
+    instant = VerticalLag(0.0)
+    instant.command(0, 1.5)
+    assert instant.at(0) == 1.5
