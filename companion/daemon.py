@@ -31,7 +31,7 @@ from companion.control.nmpc import RobustNMPC, SolveResult
 from companion.control.setpoints import thrust_per_mass
 from companion.flight_log import FlightLog
 from companion.link.config import with_instance
-from companion.link.errors import LinkError
+from companion.link.errors import LinkError, ProfileMismatchError
 from companion.link.factory import make_link
 from companion.link.interface import SentSetpoint
 from companion.link.setpoints import Setpoint, hold_velocity
@@ -39,6 +39,7 @@ from companion.profile import Profile
 from companion.rotations import yaw_of
 from companion.servo import (
     VerticalLag,
+    brake_input,
     measured_accel_v,
     predict_features,
     predict_settled,
@@ -510,14 +511,15 @@ class Companion:
 
     def _plan_input(self, x: np.ndarray, now_us: int) -> np.ndarray:
         """The last plan's input for now (its step k = time since it was made / delta), else
-        once the plan is used up the saturated local law K (x - xr)."""
+        (no plan yet, or used up) a braking hold: the local law K (x - xr) is only safe near
+        xr, and far from it would tilt hard with no regard for the target's visibility."""
         last = self._last_result
         assert self.nmpc is not None
         if last is not None and last.u_pred is not None:
             k = max(1, round((now_us - self._last_result_us) / 1e6 / self.profile.control.delta_s))
             if k < last.u_pred.shape[0]:
                 return np.asarray(last.u_pred[k], dtype=float)
-        return self.nmpc.design.feedback(x, self.nmpc.u_max)
+        return brake_input(x, self.nmpc.u_max)
 
     def _report(self, now_us: int, x: np.ndarray, result: SolveResult) -> None:
         """NAMED_VALUE_FLOAT for the GCS at ``servo.status_rate_hz`` of autopilot time."""
@@ -584,11 +586,15 @@ class Companion:
 
 
 async def run_companion(profile: Profile, instance: int, log_dir: Path | None) -> int:
-    """Build and run the companion; its own errors end with a message and exit code 1."""
+    """Build and run the companion; its own errors end with a message and exit code 1 (2 when
+    the vehicle found does not fit the profile)."""
     start = time.monotonic()
     companion = Companion(profile, instance, log_dir)
     try:
         return await companion.run()
+    except ProfileMismatchError as exc:
+        log.error("profile: %s", exc)
+        return 2
     except LinkError as exc:
         log.error("link: %s", exc)
         return 1

@@ -15,6 +15,8 @@ from pathlib import Path
 
 from companion.schema import ProfileError
 
+SWITCH_INTERVAL_S = 5e-4
+
 
 def main(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="companion run", description=__doc__.splitlines()[0])
@@ -42,4 +44,8 @@ def main(argv: list[str]) -> int:
         args.log_dir.mkdir(parents=True, exist_ok=True)
     from companion.daemon import run_companion
 
+    # The frame pipeline and the solver run in worker threads while the event loop parses
+    # telemetry: with CPython's default 5 ms GIL switch interval a worker that wants the GIL
+    # back can wait that long, several times per frame. 0.5 ms bounds each wait.
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     return asyncio.run(run_companion(profile, args.instance, args.log_dir))

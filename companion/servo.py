@@ -107,6 +107,19 @@ def predict_settled(
     return step_numpy(lead, u, z_star, dt_s, 2) if dt_s > 0.0 else lead
 
 
+BRAKE_TIME_S = 0.5
+
+
+def brake_input(x: np.ndarray, u_max: np.ndarray) -> np.ndarray:
+    """An input that holds: h = -v^v / BRAKE_TIME_S (m/s^2, V) saturated to U, no yaw rate.
+
+    What the loop flies while it has no plan (the first solve still running): the vehicle
+    stays where it is, level, with the target where it was in the image."""
+    u = np.zeros(4)
+    u[:3] = -np.asarray(x[4:7], dtype=float) / BRAKE_TIME_S
+    return np.clip(u, -np.asarray(u_max, dtype=float), np.asarray(u_max, dtype=float))
+
+
 def setpoint_for(
     u: np.ndarray,
     x: np.ndarray,

@@ -83,11 +83,10 @@ link:
   target_system: 1
   target_component: 1
   own_component: 191            # MAV_COMP_ID_ONBOARD_COMPUTER
-  # `arducopter` mode numbers exist (companion/link/modes.py ArduCopterModes, GUIDED = 4) but
   # ArduCopter: GUIDED for velocity targets, GUIDED_NOGPS for attitude targets; on connect the
   # link sets GUID_OPTIONS bit 3 so SET_ATTITUDE_TARGET thrust is thrust, not a climb rate.
   autopilot: arducopter
-  backend: pymavlink             # or mavsdk (MAVSDK 4: no MAVLink signing)
+  backend: pymavlink             # mavsdk cannot fly ArduCopter (refused: see the README)
   setpoint_rate_hz: 20.0
   heartbeat_rate_hz: 1.0
   timesync_rate_hz: 1.0

@@ -112,6 +112,13 @@ class LinkConfig:
                 "the mavsdk backend cannot sign MAVLink 2 messages (MAVSDK 4 has no signing):"
                 " remove the key or use backend: pymavlink",
             )
+        if self.backend == "mavsdk" and self.autopilot == "arducopter":
+            raise ProfileError(
+                "backend",
+                "mavsdk with link.autopilot: arducopter is not supported (MAVSDK 4's"
+                " offboard asks ArduCopter for GUIDED only: no attitude setpoints, GUIDED_NOGPS"
+                " or GUID_OPTIONS thrust semantics); use backend: pymavlink",
+            )
 
     @property
     def parsed_url(self) -> LinkUrl:

@@ -11,6 +11,11 @@ class LinkConfigError(LinkError):
     """The link cannot be opened as configured (bad URL, unsupported baud, unreadable key)."""
 
 
+class ProfileMismatchError(LinkConfigError):
+    """The vehicle found does not fit the profile (e.g. its autopilot and ``link.backend``):
+    a profile error found at connect, so ``companion run`` exits 2 as for a bad profile."""
+
+
 class LinkClosedError(LinkError):
     """The link was used after ``close()`` (or before ``connect()``)."""
 

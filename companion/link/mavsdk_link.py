@@ -32,7 +32,16 @@ Where the two backends differ, and why (measured against the bundled SITL):
   re-sends at 20 Hz of WALL time, i.e. 20/K Hz of a SITL at ``--speed K``: PX4's 2 Hz minimum
   holds up to K = 10), ``heartbeat_rate_hz`` (MAVSDK's own 1 Hz), ``timesync_rate_hz``,
   ``command_retries`` (MAVSDK retries itself; ``command_timeout_s`` still bounds each call
-  locally) and ``tlog_path`` (MAVSDK gives no raw bytes of a UDP or serial connection).
+  locally).
+- ``tlog_path``: MAVSDK gives no raw bytes of its connection, so on a UDP link the backend
+  puts a relay between the autopilot and MAVSDK that logs every packet both ways
+  (:mod:`companion.link.udp_relay`); on a serial link no .tlog is written (logged at start).
+- ArduCopter is refused at connect (:class:`LinkConfigError` naming ``link.backend`` and
+  ``link.autopilot``; a profile saying ``autopilot: arducopter`` is refused when loaded):
+  MAVSDK 4's ``offboard.start`` asks ArduCopter for GUIDED only, which takes no attitude
+  setpoint, it cannot set ``GUID_OPTIONS`` bit 3 (thrust semantics) or switch to GUIDED_NOGPS
+  as part of OFFBOARD, and its setpoint re-sending stops when the HEARTBEAT shows no PX4
+  OFFBOARD. The pymavlink backend flies ArduCopter.
 
 Every MAVSDK call runs in an executor thread (``mavsdk.asyncio``) under a local timeout; only
 the sender task touches the Offboard plugin, so it is never destroyed under a running call.
@@ -64,12 +73,15 @@ from companion.link.errors import (
     LinkConfigError,
     LinkError,
     NoSetpointError,
+    ProfileMismatchError,
 )
 from companion.link.gcs import named_value_float_message, statustext_messages
 from companion.link.interface import SentSetpoint, SetpointListener
-from companion.link.modes import FlightMode, modes_for
+from companion.link.modes import AutoModes, FlightMode, modes_for
 from companion.link.setpoints import AttitudeSetpoint, Setpoint, hold_like
 from companion.link.state import AttitudeSink, StatusText, TelemetryDecoder, VehicleState
+from companion.link.tlog import TlogWriter
+from companion.link.udp_relay import UdpTlogRelay
 from companion.link.url import SerialUrl, UdpUrl
 
 log = logging.getLogger("companion.link")
@@ -79,6 +91,12 @@ sdk_log = logging.getLogger("companion.link.mavsdk")
 # PX4's yaw P (MC_YAW_P, 2.8 by default and in the SITL) turns that error into a rate of about r.
 YAW_LEAD_S = 0.35
 WATCHDOG_CHECKS = 4  # watchdog checks per watchdog_s
+TLOG_FLUSH_S = 1.0  # local s between flushes of the relay's .tlog
+ARDUCOPTER_REFUSAL = (
+    "link.backend: mavsdk with link.autopilot: arducopter (an ArduPilot HEARTBEAT) is not"
+    " supported: MAVSDK 4's offboard asks ArduCopter for GUIDED only (no attitude setpoints,"
+    " no GUIDED_NOGPS, no GUID_OPTIONS thrust semantics); use link.backend: pymavlink"
+)
 
 
 def mavsdk_url(cfg: LinkConfig) -> str:
@@ -162,8 +180,10 @@ class MavsdkLink(TelemetryWaits):
             )
         self.cfg = cfg
         self.url = mavsdk_url(cfg)
-        if cfg.tlog_path is not None:
-            log.info("link.tlog_path %s: not written by the mavsdk backend", cfg.tlog_path)
+        if cfg.tlog_path is not None and not isinstance(cfg.parsed_url, UdpUrl):
+            log.warning("link.tlog_path %s: no .tlog on a serial mavsdk link", cfg.tlog_path)
+        self._relay: UdpTlogRelay | None = None
+        self._ardupilot_seen = False  # a HEARTBEAT of the autopilot named ArduPilot
         self.modes = modes_for(cfg.autopilot)
         self.clock = AutopilotClock()
         self.hover_thrust = hover_thrust
@@ -247,6 +267,7 @@ class MavsdkLink(TelemetryWaits):
         config = Configuration.create_manual(self.cfg.source_system, self.cfg.own_component, True)
         self._sdk = Mavsdk(config)
         self._opened = True
+        await self._start_relay()
         try:
             await self._call("add_any_connection", self._sdk.add_any_connection(self.url), 5.0)
         except Exception as exc:
@@ -264,6 +285,8 @@ class MavsdkLink(TelemetryWaits):
         self._sender_task = self._spawn(self._sender(), "setpoints")
         self._spawn(self._watchdog(), "watchdog")
         await self._wait_first_heartbeat(str(self.url))
+        if self._ardupilot_seen:
+            raise ProfileMismatchError(ARDUCOPTER_REFUSAL)
         for name, rate_hz in self.cfg.stream_rates_hz.items():
             msg_id = getattr(mavlink, f"MAVLINK_MSG_ID_{name}")
             interval_us = -1.0 if rate_hz <= 0 else 1e6 / rate_hz
@@ -282,6 +305,27 @@ class MavsdkLink(TelemetryWaits):
             self.modes.name,
             self._state.mode_label,
         )
+
+    async def _start_relay(self) -> None:
+        """With ``tlog_path`` on a UDP link: the logging relay, and MAVSDK connects to it."""
+        url = self.cfg.parsed_url
+        if self.cfg.tlog_path is None or not isinstance(url, UdpUrl):
+            return
+        relay = UdpTlogRelay(url, TlogWriter(self.cfg.tlog_path))
+        try:
+            await relay.start()
+        except OSError as exc:
+            relay.close()
+            raise LinkConfigError(f"link.url {self.cfg.url}: relay cannot open it: {exc}") from None
+        self._relay = relay
+        self.url = relay.mavsdk_url
+        self._spawn(self._flush_tlog(relay), "tlog")
+        log.info("mavsdk via relay %s -> %s, .tlog %s", url, self.url, self.cfg.tlog_path)
+
+    async def _flush_tlog(self, relay: UdpTlogRelay) -> None:
+        while True:
+            await asyncio.sleep(TLOG_FLUSH_S)
+            relay.flush()
 
     async def _find_system(self) -> Any:
         """The MAVSDK system of ``target_system`` (first_autopilot, then the others)."""
@@ -326,6 +370,8 @@ class MavsdkLink(TelemetryWaits):
         if self._sdk is not None:
             self._sdk.destroy()  # destroys the plugins with it, and ends MAVSDK's threads
             self._sdk = None
+        if self._relay is not None:
+            self._relay.close()  # after MAVSDK: its last packets are in the log too
 
     # ------------------------------------------------------------------ telemetry
     def _mine(self, system_id: int, component_id: int) -> bool:
@@ -347,9 +393,17 @@ class MavsdkLink(TelemetryWaits):
                 continue
             try:
                 fields = json.loads(m.fields_json)
+                self._select_modes(int(fields["autopilot"]))
                 self._decoder.handle(_Msg("HEARTBEAT", fields), self._received())
             except (ValueError, KeyError, TypeError):
                 self._state.counters.bad_data += 1
+
+    def _select_modes(self, autopilot: int) -> None:
+        """Note an ArduPilot HEARTBEAT (refused at connect); ``auto`` follows the field."""
+        if autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA:
+            self._ardupilot_seen = True
+        if isinstance(self.modes, AutoModes):
+            self.modes.select(autopilot)
 
     async def _attitudes(self) -> None:
         async for q in self._telemetry.subscribe_attitude_quaternion():

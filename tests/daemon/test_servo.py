@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from companion.servo import VerticalLag, predict_settled
+from companion.servo import VerticalLag, brake_input, predict_settled
 
 Z_STAR = 1.0
 TAU = np.array([0.1, 0.1, 0.05])
@@ -92,3 +92,11 @@ def test_vertical_lag_replays_the_commands_through_a_first_order_lag():
     instant = VerticalLag(0.0)
     instant.command(0, 1.5)
     assert instant.at(0) == 1.5
+
+
+def test_the_brake_input_opposes_the_velocity_within_u():
+    u_max = np.array([2.0, 2.0, 2.0, 0.3])
+    x = np.array([0.9, -0.1, 1.9, 0.07, 0.2, -0.1, 3.0])
+    u = brake_input(x, u_max)
+    np.testing.assert_allclose(u, [-0.4, 0.2, -2.0, 0.0])
+    assert np.all(brake_input(np.zeros(7), u_max) == 0.0)

@@ -441,3 +441,12 @@ def test_paper_scenario_converges_on_the_mavsdk_backend(tmp_path: Path):
     assert res.companion_exit == 0
     assert res.verdict is not None and res.verdict.converged, res.companion
     assert "over MAVSDK" in (tmp_path / "companion.out").read_text()  # the backend flown
+    # The daemon's --log-dir .tlog, written by the relay in front of MAVSDK: the SITL's
+    # HEARTBEATs and the attitude setpoints the companion flew with.
+    kinds: dict[tuple[str, int], int] = {}
+    mlog = mavutil.mavlink_connection(str(tmp_path / "companion.tlog"))
+    while (msg := mlog.recv_match()) is not None:
+        key = (msg.get_type(), msg.get_srcComponent())
+        kinds[key] = kinds.get(key, 0) + 1
+    assert kinds.get(("HEARTBEAT", 1), 0) >= 2, kinds
+    assert kinds.get(("SET_ATTITUDE_TARGET", 191), 0) > 20, kinds
