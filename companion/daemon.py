@@ -40,13 +40,15 @@ from companion.rotations import yaw_of
 from companion.servo import (
     VerticalLag,
     brake_input,
+    bridge_features,
+    displacement_ned,
     measured_accel_v,
-    predict_features,
     predict_settled,
     setpoint_for,
     state_vector,
 )
 from companion.supervisor.machine import Action, Observation, State, Supervisor
+from companion.vision.attitude import AttitudeLookupError
 from companion.vision.frame import FrameSourceError, FrameTimeoutError
 from companion.vision.pipeline import FeatureResult, VisionPipeline
 from companion.vision.sources import make_frame_source
@@ -376,7 +378,7 @@ class Companion:
         cfg = self.profile
         if cfg.servo.predict_latency:
             z = cfg.desired.height_m
-            x = predict_features(x, self._last_u, (now_us - feat.capture_time_us) / 1e6, z)
+            x[:4] = self._bridged_features(feat, yaw, now_us)
             sv = cfg.servo
             a_now = measured_accel_v(st.attitude.q, yaw, thrust_per_mass(self._last_u))
             a_now[2] = self._vertical.at(now_us)
@@ -434,6 +436,7 @@ class Companion:
                 "in_terminal_set": int(result.in_terminal_set) if result else "",
                 "fallback": result.fallback if result else "",
                 "late": int(late),
+                "visibility_slack_px": result.visibility_slack_px if result else "",
                 "frame": feat.frame_number,
                 "x_pred": ";".join(":".join(f"{v:.5g}" for v in xk) for xk in result.x_pred)
                 if result is not None and result.x_pred is not None
@@ -496,6 +499,17 @@ class Companion:
             u = np.asarray(u_pred[k], dtype=float)
             self._apply_input(t0_us + int(k * delta_us), u)
             self.link.set_setpoint(self._setpoint(u, x, yaw))
+
+    def _bridged_features(self, feat: FeatureResult, yaw_now: float, now_us: int) -> np.ndarray:
+        """The frame's s brought from its capture time to ``now_us`` with the autopilot's
+        velocity estimate and yaw (:func:`companion.servo.bridge_features`)."""
+        assert feat.s is not None
+        try:
+            yaw_then = yaw_of(tuple(self.pipeline.history.at(feat.capture_time_us)))
+        except AttitudeLookupError:
+            yaw_then = yaw_now  # the frame outlived the history: its s as measured
+        dp = displacement_ned(self.link.state.velocity_samples, feat.capture_time_us, now_us)
+        return bridge_features(feat.s, dp, yaw_then, yaw_now, self.profile.desired.height_m)
 
     def _apply_input(self, t_us: int, u: np.ndarray) -> None:
         """``u`` is what the vehicle is commanded from ``t_us`` (autopilot time) on."""

@@ -38,6 +38,7 @@ COLUMNS = (
     "in_terminal_set",
     "fallback",
     "late",
+    "visibility_slack_px",
     "feature_age_s",
     "frame",
     "roll",

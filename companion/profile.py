@@ -27,8 +27,9 @@ FOREIGN = ("sitl",)  # the simulator's own section, shared in the SITL profile
 class ServoConfig:
     """Profile section ``servo``: the control loop around the NMPC.
 
-    ``predict_latency``: propagate s from the frame's capture time to the solve time with the
-    model and the last applied input; then hand the NMPC the state in the coordinates where
+    ``predict_latency``: bring s from the frame's capture time to the solve time with the
+    autopilot's velocity estimate and yaw over the frame's age
+    (:func:`companion.servo.bridge_features`); then hand the NMPC the state in the coordinates where
     the inner loops' lags are settled, ``actuation_delay_s`` ahead
     (:func:`companion.servo.predict_settled`): the NMPC plans from where the vehicle will be
     when its new command acts, counting the velocity still stored in the tilt and the thrust.

@@ -6,6 +6,7 @@ roll/pitch); NED for what the autopilot receives.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -20,15 +21,39 @@ def state_vector(s: np.ndarray, v_ned: tuple[float, float, float], yaw: float) -
     return np.concatenate([np.asarray(s, dtype=float), v_v])
 
 
-def predict_features(x: np.ndarray, u: np.ndarray, dt_s: float, z_star: float) -> np.ndarray:
-    """x with its features s propagated ``dt_s`` seconds (the frame's age) under input ``u``.
+def displacement_ned(
+    samples: Sequence[tuple[int, tuple[float, float, float]]], t0_us: int, t1_us: int
+) -> np.ndarray:
+    """How far (m, NED) the vehicle moved from ``t0_us`` to ``t1_us`` by its own velocity
+    estimate: ``samples`` (time us ascending, v NED m/s) integrated piecewise linearly; past
+    the newest sample its velocity is held, before the oldest the oldest's."""
+    if t1_us <= t0_us or not samples:
+        return np.zeros(3)
+    t = np.array([s[0] for s in samples], dtype=float)
+    v = np.array([s[1] for s in samples], dtype=float)
+    inner = (t > t0_us) & (t < t1_us)
+    knots = np.concatenate([[t0_us], t[inner], [t1_us]])
+    vel = np.column_stack([np.interp(knots, t, v[:, i]) for i in range(3)])
+    dt = np.diff(knots) / 1e6
+    return ((vel[1:] + vel[:-1]) / 2 * dt[:, None]).sum(axis=0)
 
-    The velocity is left as measured: telemetry is fresher than the frame.
-    """
-    if dt_s <= 0.0:
-        return x
-    ahead = step_numpy(x, u, z_star, dt_s, 1)
-    return np.concatenate([ahead[:4], x[4:]])
+
+def bridge_features(
+    s: np.ndarray, dp_ned: np.ndarray, yaw_then: float, yaw_now: float, z_star: float
+) -> np.ndarray:
+    """Features ``s`` measured at yaw ``yaw_then`` (rad) brought to now, the vehicle having
+    moved ``dp_ned`` (m, NED) and turned to ``yaw_now`` since: exact kinematics of SPEC.md's
+    moments (s1, s2 = x_g^v / z*, s3 = height / z*, s4 = yaw offset), no model and no input
+    history, so a frame 0.1 s old costs nothing but the estimate's own error."""
+    s = np.asarray(s, dtype=float)
+    dp = np.asarray(dp_ned, dtype=float)
+    to_target = rz(yaw_then)[:2, :2] @ (s[:2] * z_star) - dp[:2]  # NED, vehicle -> target
+    out = np.empty(4)
+    out[:2] = rz(yaw_now)[:2, :2].T @ to_target / z_star
+    out[2] = s[2] - dp[2] / z_star  # NED z is down: moving down lowers the height
+    d_yaw = math.remainder(yaw_now - yaw_then, math.tau)
+    out[3] = s[3] - d_yaw
+    return out
 
 
 G = 9.8

@@ -110,6 +110,8 @@ control:
   visibility:                     # keep the target in the *real* image (camera:, target: above)
     enabled: true
     margin_px: 60                 # full-resolution px (15 px of the 648x486 stream)
+    soft: true                    # a slack per step, exact L1 penalty: never infeasible
+    slack_weight: 5000            # cost per px, ~90x the hard rows' largest multiplier
   design:
     kappa_fraction: 0.1
     lipschitz_samples: 20000
@@ -157,7 +159,7 @@ supervisor:                       # times are seconds of the autopilot's clock
   linger_s: 1.0
 
 servo:
-  predict_latency: true           # propagate s from capture time to solve time
+  predict_latency: true           # bring s from capture time to now (velocity estimate, yaw)
   actuation_delay_s: 0.01         # ... and the state over the delay before a command acts,
   attitude_lag_s: 0.10            # in coordinates where the tilt's lag (mean delay of the
   thrust_lag_s: 0.05              # attitude loop's step response) and the thrust's are settled

@@ -1,16 +1,23 @@
 #!/usr/bin/env python3
-"""Benchmark of the robust NMPC solvers on a closed-loop trajectory (issue 4, item 3 and 6).
+"""Benchmark of the robust NMPC solvers on a closed-loop trajectory (issues 4 and 5).
 
 Every configuration solves the *same* states: the numpy "true" plant (|w|_2 <= w_bar, four
 seeds x 150 steps of 0.1 s from the paper's s(0)) is driven by the reference, CasADi Opti +
 IPOPT at its default options (the paper's set-up), and at each step every configuration solves
-from the measured state with its own warm start, interleaved in one process. Dual mode is off
-here so that every step is a solve (600 per configuration). Times are wall times of the whole
-``RobustNMPC.solve`` call (Python included), with the garbage collector paused.
+from the measured state with its own warm start, interleaved in one process (a busy machine
+slows every configuration alike, and no solver runs on a cache its own last call warmed, as in
+flight). Dual mode is off here so that every step is a solve (600 per configuration). Times
+are wall times of the whole ``RobustNMPC.solve`` call (Python included), with the garbage
+collector paused.
 
-Prints a table per section and, as its last line, one JSON object for the default
-configuration at N = 4: median_ms, p99_ms, max_ms, ipopt_median_ms (the reference),
-speedup_vs_ipopt, max_du_vs_ipopt, p99_ms_n20.
+DEFAULT is :class:`SolverConfig` as it stands (no profile overrides) on the paper's problem
+(no real-image rows); PROFILE is the SITL profile's control section as it flies (real-image
+rows on, soft). Prints one table (a block per problem, each speed-up against its block's
+reference) and, as its last line, one JSON object: for DEFAULT at N = 4 ``median_ms``,
+``p99_ms``, ``max_ms``, ``ipopt_median_ms`` (the reference), ``speedup_vs_ipopt``,
+``max_du_vs_ipopt``; ``p99_ms_n20`` (DEFAULT at N = 20); for PROFILE ``vis_median_ms``,
+``vis_p99_ms``, ``vis_max_ms``, ``vis_speedup_vs_ipopt``, ``vis_max_du_vs_ipopt`` and
+``vis_max_slack_px`` (largest visibility slack of any of its plans, px).
 
 Usage: PYTHONPATH=. .venv/bin/python scripts/bench_nmpc.py [--seeds 4] [--steps 150]
 """
@@ -35,10 +42,16 @@ sys.path.insert(0, str(ROOT))
 from companion.control import closed_loop as cl  # noqa: E402
 from companion.control import design as design_mod  # noqa: E402
 from companion.control import visibility as vis  # noqa: E402
-from companion.control.config import ControlConfig, load_control_profile  # noqa: E402
+from companion.control.config import (  # noqa: E402
+    ControlConfig,
+    SolverConfig,
+    load_control_profile,
+)
 from companion.control.nmpc import RobustNMPC, with_solver  # noqa: E402
 
 PROFILE = ROOT / "config" / "sitl.yaml"
+# qpOASES as configured before enableEqualities (for the comparison row).
+OLD_QPOASES = {"error_on_fail": False, "printLevel": "none", "enableEqualities": False}
 
 
 @dataclass
@@ -50,19 +63,21 @@ class Stats:
     times: list[float] = field(default_factory=list)
     iters: list[int] = field(default_factory=list)
     du: list[float] = field(default_factory=list)
+    slack_px: list[float] = field(default_factory=list)
     fallbacks: int = 0
-    backup: int = 0
+    backup: int = 0  # solves whose input came from the backup QP solver or the IPOPT rescue
 
-    def row(self, ref_median: float) -> str:
+    def row(self, problem: str, ref_median: float) -> str:
         if self.nmpc is None:
-            return f"| {self.name:<40} | unavailable: {self.error[:70]} |"
+            return f"| {problem:<13} | {self.name:<42} | unavailable: {self.error[:70]} |"
         t = np.array(self.times) * 1e3
         med = float(np.median(t))
         return (
-            f"| {self.name:<40} | {'yes' if self.nmpc.compiled else 'no':>3} | {len(t):>4} "
-            f"| {med:8.3f} | {np.percentile(t, 99):8.3f} | {t.max():8.3f} "
+            f"| {problem:<13} | {self.name:<42} | {'yes' if self.nmpc.compiled else 'no':>3} "
+            f"| {len(t):>4} | {med:8.3f} | {np.percentile(t, 99):8.3f} | {t.max():8.3f} "
             f"| {np.median(self.iters):4.0f} | {max(self.iters):4d} | {max(self.du):9.2e} "
-            f"| {self.fallbacks:3d} | {self.backup:3d} | {ref_median / med:7.1f} |"
+            f"| {self.fallbacks:3d} | {self.backup:3d} | {max(self.slack_px):8.2f} "
+            f"| {ref_median / med:7.1f} |"
         )
 
     def summary(self) -> dict[str, float]:
@@ -72,14 +87,15 @@ class Stats:
             "p99_ms": float(np.percentile(t, 99)),
             "max_ms": float(t.max()),
             "max_du": float(max(self.du)),
+            "max_slack_px": float(max(self.slack_px)),
         }
 
 
 HEADER = (
-    "| configuration                            | jit |    n | median ms|   p99 ms|   max ms "
-    "| it50 | itmx | max|du-u_ref| | fb | bkp | speedup |\n"
-    "|------------------------------------------|-----|------|----------|---------|----------"
-    "|------|------|-----------|-----|-----|---------|"
+    "| problem       | configuration                              | jit |    n | median ms"
+    " |   p99 ms |   max ms | it50 | itmx | max|du-u_ref| | fb | bkp | slack px | speedup |\n"
+    "|---------------|--------------------------------------------|-----|------|----------"
+    "-|----------|----------|------|------|-----------|-----|-----|----------|---------|"
 )
 
 
@@ -109,6 +125,7 @@ def run_interleaved(
                 ref.times.append(r.solve_time_s)
                 ref.iters.append(r.iterations)
                 ref.du.append(0.0)
+                ref.slack_px.append(r.visibility_slack_px)
                 ref.fallbacks += r.used_fallback
                 # Rotate the order each step: no configuration always runs on a cold cache.
                 turn[0] += 1
@@ -118,8 +135,9 @@ def run_interleaved(
                     s.times.append(o.solve_time_s)
                     s.iters.append(o.iterations)
                     s.du.append(float(np.max(np.abs(o.u - r.u))))
+                    s.slack_px.append(o.visibility_slack_px)
                     s.fallbacks += o.used_fallback
-                    s.backup += bool(s.nmpc.backup) and o.solver == s.nmpc.backup.label
+                    s.backup += bool(o.solver) and o.solver != s.nmpc.backend.label
                 return r
 
             cl.simulate(
@@ -135,22 +153,26 @@ def run_interleaved(
         gc.enable()
 
 
-def section(title: str, ref: Stats, others: list[Stats]) -> None:
+def rows(problem: str, ref: Stats, others: list[Stats]) -> list[str]:
     ref_med = float(np.median(ref.times)) * 1e3
-    print(f"\n## {title}\n")
-    print(HEADER)
-    for s in [ref, *others]:
-        print(s.row(ref_med))
+    return [s.row(problem, ref_med) for s in [ref, *others]]
 
 
 def paper_problem(control: ControlConfig, n: int) -> ControlConfig:
-    c = dataclasses.replace(
+    """The paper's problem at horizon N with the DEFAULT solver (SolverConfig's defaults)."""
+    return dataclasses.replace(
         control,
         visibility=dataclasses.replace(control.visibility, enabled=False),
         dual_mode=False,
         horizon_s=round(n * control.delta_s, 10),
+        solver=SolverConfig(cache_dir=control.solver.cache_dir),
     )
-    return with_solver(c, method="sqpmethod", qpsol="qrqp", backup_qpsol="qpoases", jit=True)
+
+
+def with_visibility(control: ControlConfig, **changes: object) -> ControlConfig:
+    return dataclasses.replace(
+        control, visibility=dataclasses.replace(control.visibility, **changes)
+    )
 
 
 def visibility_margins(control: ControlConfig, design: design_mod.Design) -> dict[str, float]:
@@ -160,9 +182,7 @@ def visibility_margins(control: ControlConfig, design: design_mod.Design) -> dic
     geom = vis.image_geometry(cam, 0.0, 0.0)
     out = {}
     for on in (True, False):
-        c = dataclasses.replace(
-            control, visibility=dataclasses.replace(control.visibility, enabled=on)
-        )
+        c = with_visibility(control, enabled=on)
         nmpc = RobustNMPC(c, design)
         run = cl.simulate(
             nmpc.solve,
@@ -186,6 +206,7 @@ def main(argv: list[str]) -> int:
     logging.basicConfig(level=logging.ERROR)
     control, desired = load_control_profile(PROFILE)
     z_star = desired.height_m
+    table: list[str] = []
 
     # ---------------------------------------------------------------- N = 4, every solver
     base = paper_problem(control, 4)
@@ -196,21 +217,19 @@ def main(argv: list[str]) -> int:
         design4,
     )
     configs = [
-        ("DEFAULT sqpmethod/qrqp (+qpoases backup)", {}),
+        ("DEFAULT sqpmethod/qrqp (qpoases, ipopt)", {}),
         ("sqpmethod/qrqp, no jit", {"jit": False}),
-        ("sqpmethod/qrqp, no backup", {"backup_qpsol": "none"}),
+        ("sqpmethod/qrqp, no backup, no rescue", {"backup_qpsol": "none", "rescue": "none"}),
+        ("sqpmethod/qrqp, tol 1e-6", {"tol": 1e-6}),
         ("sqpmethod/qpoases", {"qpsol": "qpoases"}),
         ("sqpmethod/hpipm, no backup", {"qpsol": "hpipm", "backup_qpsol": "none"}),
-        ("ipopt tuned, no jit", {"method": "ipopt", "jit": False}),
         ("ipopt tuned, jit", {"method": "ipopt"}),
         ("fatrop, jit", {"method": "fatrop"}),
         ("RTI: sqpmethod/qrqp 1 iteration", {"rti": True, "backup_qpsol": "none"}),
     ]
     others = [build(name, with_solver(base, **kw), design4) for name, kw in configs]
     run_interleaved(ref, others, base, args.seeds, args.steps)
-    section(
-        f"N = 4 (T = 0.4 s), {args.seeds} seeds x {args.steps} steps, paper problem", ref, others
-    )
+    table += rows("N=4", ref, others)
     default4 = others[0].summary()
     ref4 = float(np.median(ref.times)) * 1e3
 
@@ -219,37 +238,59 @@ def main(argv: list[str]) -> int:
     for n in (10, 20):
         cfg = paper_problem(control, n)
         d = design_mod.design(cfg, z_star)
-        ref_n = build(
-            f"opti + ipopt defaults, N={n}", with_solver(cfg, method="opti_ipopt", jit=False), d
-        )
+        ref_n = build("opti + ipopt defaults", with_solver(cfg, method="opti_ipopt", jit=False), d)
         oth = [
-            build(f"DEFAULT sqpmethod/qrqp, N={n}", cfg, d),
+            build("DEFAULT sqpmethod/qrqp (qpoases, ipopt)", cfg, d),
             build(
-                f"sqpmethod/hpipm, no backup, N={n}",
+                "sqpmethod/hpipm, no backup",
                 with_solver(cfg, qpsol="hpipm", backup_qpsol="none"),
                 d,
             ),
-            build(f"ipopt tuned jit, N={n}", with_solver(cfg, method="ipopt"), d),
+            build("ipopt tuned, jit", with_solver(cfg, method="ipopt"), d),
         ]
         run_interleaved(ref_n, oth, cfg, args.seeds, args.steps)
-        section(f"N = {n} (T = {n * cfg.delta_s:.1f} s)", ref_n, oth)
+        table += rows(f"N={n}", ref_n, oth)
         if n == 20:
             p99_n20 = oth[0].summary()["p99_ms"]
 
     # ---------------------------------------------------------------- real-image visibility
     vis_base = dataclasses.replace(control, dual_mode=False)
     vis_ref = build(
-        "opti + ipopt defaults, visibility",
+        "opti + ipopt defaults",
         with_solver(vis_base, method="opti_ipopt", jit=False),
         design4,
     )
+    profile_solver = control.solver
     vis_others = [
-        build("PROFILE sqpmethod/qpoases, visibility", vis_base, design4),
-        build("sqpmethod/qrqp+qpoases, visibility", with_solver(vis_base, qpsol="qrqp"), design4),
-        build("ipopt tuned jit, visibility", with_solver(vis_base, method="ipopt"), design4),
+        build(f"PROFILE sqpmethod/{profile_solver.qpsol} soft", vis_base, design4),
+        build(
+            f"sqpmethod/{profile_solver.qpsol} hard rows",
+            with_visibility(vis_base, soft=False),
+            design4,
+        ),
+        build(
+            "qpoases soft, gaps as rows (before)",
+            with_solver(vis_base, qpsol="qpoases", options={"qpsol_options": OLD_QPOASES}),
+            design4,
+        ),
+        build("sqpmethod/qrqp (qpoases, ipopt) soft", with_solver(vis_base, qpsol="qrqp"), design4),
+        build("ipopt tuned, jit, soft", with_solver(vis_base, method="ipopt"), design4),
     ]
     run_interleaved(vis_ref, vis_others, vis_base, args.seeds, args.steps)
-    section("N = 4 with the real-image constraint (SITL profile)", vis_ref, vis_others)
+    table += rows("N=4 + vis", vis_ref, vis_others)
+    profile4 = vis_others[0].summary()
+    vis_ref4 = float(np.median(vis_ref.times)) * 1e3
+
+    print(
+        f"\n## Robust NMPC solve times, {args.seeds} seeds x {args.steps} steps per block "
+        "(ms, whole solve() call)\n"
+    )
+    print(HEADER)
+    print("\n".join(table))
+    print(
+        "\nfb: solves that fell back (no usable solution); bkp: solves answered by the backup "
+        "QP solver or the IPOPT rescue; slack px: largest visibility slack of a plan."
+    )
     margins = visibility_margins(control, design4)
     print(
         "\nWorst target point outside the real image (px, < 0 = inside), nominal closed loop "
@@ -265,6 +306,12 @@ def main(argv: list[str]) -> int:
         "speedup_vs_ipopt": round(ref4 / default4["median_ms"], 1),
         "max_du_vs_ipopt": float(f"{default4['max_du']:.3g}"),
         "p99_ms_n20": round(p99_n20, 4),
+        "vis_median_ms": round(profile4["median_ms"], 4),
+        "vis_p99_ms": round(profile4["p99_ms"], 4),
+        "vis_max_ms": round(profile4["max_ms"], 4),
+        "vis_speedup_vs_ipopt": round(vis_ref4 / profile4["median_ms"], 1),
+        "vis_max_du_vs_ipopt": float(f"{profile4['max_du']:.3g}"),
+        "vis_max_slack_px": round(profile4["max_slack_px"], 3),
     }
     print()
     print(json.dumps(result))

@@ -52,7 +52,7 @@ from sitl.judge import U_MAX
 from sitl.truthlog import read_truth_log
 
 SPEED = 2.0  # the integration tests' speed: faster lets the companion's wall time eat sim time
-V_TOL = 0.06  # m/s over the 0.5 bound, as tests/flightcheck.py (attitude-loop lag)
+V_TOL = 0.0  # m/s over the 0.5 bound: none, as tests/flightcheck.py
 U_TOL = 1e-6  # IPOPT/qpOASES relax bounds by about 2e-8
 POSE_TOL_M = 0.10
 HOLD_MODE = 50593792  # PX4 AUTO_LOITER custom_mode

@@ -79,7 +79,11 @@ class SolverConfig:
     (a real-time iteration: faster, but its inputs differ from the converged ones).
     ``backup_qpsol``: for sqpmethod, a second QP solver tried when the first fails (qrqp is
     fast but stalls on some indefinite QPs that qpOASES solves); ``none`` disables it.
-    ``max_iter`` bounds the SQP iterations, ``qp_max_iter`` qrqp's iterations per QP.
+    ``rescue``: for sqpmethod, ``ipopt`` is tried last when every SQP attempt failed (slow,
+    but its line search converges where full-step SQP cycles, e.g. on plans far outside the
+    image under soft visibility rows); ``none`` disables it.
+    ``max_iter`` bounds the SQP iterations (few: a failing attempt should hand over early),
+    ``qp_max_iter`` qrqp's iterations per QP (null: ``max(20, 200 // N)``, 50 at N = 4).
     ``jit`` compiles the problem's functions with gcc (cached under ``cache_dir``); without a
     compiler it falls back to the interpreted path with a logged warning. ``options`` are
     passed to the CasADi plugin as they are (they override the tuned defaults).
@@ -88,10 +92,13 @@ class SolverConfig:
     method: Literal["sqpmethod", "ipopt", "opti_ipopt", "fatrop"] = "sqpmethod"
     qpsol: Literal["qrqp", "hpipm", "osqp", "qpoases"] = "qrqp"
     backup_qpsol: Literal["none", "qrqp", "hpipm", "osqp", "qpoases"] = "qpoases"
+    rescue: Literal["none", "ipopt"] = "ipopt"
     jit: bool = True
     rti: bool = False
-    max_iter: int = field(default=50, metadata=positive())
-    qp_max_iter: int = field(default=100, metadata=positive())
+    max_iter: int = field(default=15, metadata=positive())
+    qp_max_iter: int | None = field(
+        default=None, metadata=check(lambda v: v is None or v > 0, "must be > 0 or null")
+    )
     tol: float = field(default=1.0e-8, metadata=positive())
     cache_dir: str = "~/.cache/ibvs-companion/jit"
     options: dict[str, Any] = field(default_factory=dict)
@@ -136,11 +143,22 @@ class VisibilityConfig:
 
     ``camera`` null: :func:`load_control_profile` fills it from the profile's top-level
     ``camera:`` and ``target:`` sections.
+
+    ``soft`` (default): each predicted step's rows may be violated by a slack ``e_k >= 0``
+    (px at the image edge) at the cost ``slack_weight * sum_k e_k`` (cost per px), an exact L1
+    penalty: as long as ``slack_weight`` exceeds the rows' multipliers the slack is zero
+    whenever the hard rows are feasible, and the problem is never infeasible because of what
+    the camera sees. ``soft: false`` makes them hard rows. The default 5000 is about 90 times
+    the largest multiplier of the hard rows measured from the paper's start (56 per px): far
+    from the desired pose the terminal penalty's gradient raises the multipliers, and at 500 a
+    start 180 px beyond the window settled into a circling equilibrium that 5000 left.
     """
 
     enabled: bool = False
     margin_px: float = field(default=20.0, metadata=non_negative())
     camera: VisibilityCamera | None = None
+    soft: bool = True
+    slack_weight: float = field(default=5000.0, metadata=positive())
 
 
 @dataclass(frozen=True)

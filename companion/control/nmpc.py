@@ -1,22 +1,27 @@
 """Robust NMPC of the IBVS model: problem P (eq. (9)) and Algorithm 1, with a safe fallback.
 
 Decision vector (multiple shooting, stage-wise so structure-exploiting QP solvers see it):
-``w = (x_0, u_0, x_1, u_1, ..., x_{N-1}, u_{N-1}[, sigma], x_N)`` with x (7, s and v^v in V)
-and u (4, h in V [m/s^2] and psidot [rad/s]); for hpipm, which admits no input at stage N,
-the slack is carried as ``(u_{N-1}, nu), (x_N, sigma)`` with ``nu - sigma = 0``. Constraints,
-in order: per stage ``F(x_k, u_k) - x_{k+1} = 0`` (RK4 over delta, ``substeps``) then the
-real-image rows of (x_k, u_k) when enabled; then those of the end of the horizon and the
-terminal row. The measured state enters through the bounds of x_0; the tightened boxes of
-the design file bound x_1..x_N.
+``w = (x_0, u_0, x_1, u_1, ..., x_{N-1}, u_{N-1}[, sigma][, e_0..e_N], x_N)`` with x (7, s and
+v^v in V), u (4, h in V [m/s^2] and psidot [rad/s]), sigma the terminal penalty's slack and
+e_k (px) the soft real-image rows' slacks; for hpipm, which admits no input at stage N, the
+terminal slack is carried as ``(u_{N-1}, nu), (x_N, sigma)`` with ``nu - sigma = 0`` (and the
+real-image rows must be hard). Constraints, in order: per stage ``F(x_k, u_k) - x_{k+1} = 0``
+(RK4 over delta, ``substeps``) then the real-image rows of (x_k, u_k) when enabled
+(``V(x_k, u_k) - e_k <= 0``, px); then those of the end of the horizon (x_N, u_{N-1}) and the
+terminal row. The measured state enters through the bounds of x_0 only, so a measured state
+outside X is solved from, not refused; the tightened boxes of the design file bound x_1..x_N
+(hard, as U).
 
 Cost: ``delta * sum_k (|x_k - xr|_Q^2 + |u_k|_R^2) + |x_N - xr|_P^2`` (+ ``rho * sigma`` with
-the terminal penalty). Terminal modes: ``penalty`` (exact L1 penalty on
-``|x_N - xr|_P^2 - eps^2 <= sigma``, sigma >= 0), ``hard``, ``off``.
+the terminal penalty, + ``slack_weight * sum_k e_k`` with soft real-image rows: exact L1
+penalties). Terminal modes: ``penalty`` (``|x_N - xr|_P^2 - eps^2 <= sigma``, sigma >= 0),
+``hard``, ``off``.
 
 A solve tries, in order: the primary solver from the shifted previous solution, the primary
-from the rollout of the local law (a stale guess can stall the SQP), the backup QP solver.
-:meth:`RobustNMPC.solve` never raises: when nothing converges it returns the last plan's
-next input (Theorem 1's candidate) or ``K (x - xr)`` saturated to U, ``used_fallback=True``.
+from the rollout of the local law (a stale guess can stall the SQP), the backup QP solver,
+then the IPOPT rescue. :meth:`RobustNMPC.solve` never raises: when nothing converges it
+returns the last plan's next input (Theorem 1's candidate) or ``K (x - xr)`` saturated to U,
+``used_fallback=True``.
 """
 
 from __future__ import annotations
@@ -77,6 +82,9 @@ class SolveResult:
     cost: float = math.nan
     message: str = ""
     t_s: float | None = None
+    # Largest soft-visibility slack of the plan (px at the image edge; 0 = every predicted
+    # point inside its window, > 0 = the camera constraint could not be met by that much).
+    visibility_slack_px: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -87,10 +95,19 @@ class ProblemLayout:
     nvis: int
     has_slack: bool
     carry: bool = False  # slack also carried as sigma after x_N (hpipm layout)
+    n_vis_slack: int = 0  # soft visibility: e_0..e_N between sigma and x_N
 
     def x_index(self, k: int) -> slice:
-        base = k * (NX + NU) + (int(self.has_slack) if k == self.n else 0)
+        tail = int(self.has_slack) + self.n_vis_slack
+        base = k * (NX + NU) + (tail if k == self.n else 0)
         return slice(base, base + NX)
+
+    @property
+    def vis_slack_index(self) -> slice:
+        """The visibility slacks e_0..e_N (e_k relaxes the rows of stage k, e_N those of the
+        end of the horizon); an empty slice with hard rows."""
+        base = self.n * (NX + NU) + int(self.has_slack)
+        return slice(base, base + self.n_vis_slack)
 
     @property
     def slack_index(self) -> int:
@@ -141,9 +158,20 @@ class _Problem:
             V = ca.Function(
                 "V",
                 [xs, us],
-                [ca.vertcat(*vis.aggregated_terms(xs, us, self.geometry, z_star, ca, 200.0))],
+                # In pixels at the image edge (the LSE terms are in focal lengths): slacks and
+                # multipliers then come out in px and cost per px, of the cost's own scale.
+                [
+                    self.geometry.f_px
+                    * ca.vertcat(*vis.aggregated_terms(xs, us, self.geometry, z_star, ca, 200.0))
+                ],
             )
         nvis = V.size1_out(0) if V is not None else 0
+        soft = V is not None and vis_cfg.soft
+        if soft and stage_local:
+            raise ValueError(
+                "soft visibility rows need slacks that span stages, which hpipm's stage "
+                "structure cannot carry: use qrqp or qpoases (or visibility.soft: false)"
+            )
         mode = config.terminal.mode
         has_slack = mode == "penalty"
 
@@ -161,6 +189,9 @@ class _Problem:
 
         X = [ca.SX.sym(f"x{k}", NX) for k in range(n + 1)]
         U = [ca.SX.sym(f"u{k}", NU) for k in range(n)]
+        # Soft rows: V(x_k, u_k) - e_k <= 0, e_k >= 0 (one slack per predicted step, shared by
+        # its edges: only one edge of a small target can be violated at a time).
+        E = [ca.SX.sym(f"e{k}") for k in range(n + 1)] if soft else [0.0] * (n + 1)
         eps2 = design.eps**2
         # hpipm (stage_local) admits no input at stage N, so the penalty's slack is carried as
         # an 8th "state" sigma of stage N, fed by a 5th input nu of stage N-1 (nu - sigma = 0).
@@ -189,19 +220,24 @@ class _Problem:
                 lbg.append(np.zeros(NX))
                 ubg.append(np.zeros(NX))
             if V is not None:
-                leq_zero(V(X[k], U[k]), nvis)
+                leq_zero(V(X[k], U[k]) - E[k], nvis)
             if stage_local and V is not None and k == n - 1:
                 # hpipm: every row involves one stage, so the end of the horizon is written
                 # on F(x_{N-1}, u_{N-1}) (= x_N when feasible).
                 leq_zero(V(x_next, U[k]), nvis)
         if V is not None and not stage_local:
-            leq_zero(V(X[n], U[n - 1]), nvis)
+            leq_zero(V(X[n], U[n - 1]) - E[n], nvis)
         e_n = X[n] - X_REF
         if mode == "penalty" and not carry:
             sigma = ca.SX.sym("sigma")
             w.append(sigma)
             lbw.append(np.zeros(1))
             ubw.append(np.full(1, np.inf))
+        if soft:
+            w += E
+            lbw.append(np.zeros(n + 1))
+            ubw.append(np.full(n + 1, np.inf))
+            J += vis_cfg.slack_weight * ca.sum1(ca.vertcat(*E))
         w.append(X[n])
         lbw.append(-design.bounds[n])
         ubw.append(design.bounds[n])
@@ -227,6 +263,7 @@ class _Problem:
             nvis=nvis,
             has_slack=has_slack,
             carry=carry,
+            n_vis_slack=(n + 1) if soft else 0,
         )
         n_term = 0 if mode == "off" else 1
         # Stage structure for hpipm (stage_local): [x0 u0 .. x_{N-1} u_{N-1} (nu) x_N (sigma)].
@@ -238,16 +275,24 @@ class _Problem:
         }
         self.F = F
         self.V = V
-        # The saturated local law rolled out over the horizon (dual mode, cold starts).
+        # The saturated local law rolled out over the horizon (dual mode, cold starts), with
+        # the smallest visibility slacks that make it feasible (zeros with hard rows).
         x_in = ca.SX.sym("x0", NX)
         xk = x_in
-        cols_x, cols_u = [xk], []
+        cols_x, cols_u, cols_e = [xk], [], []
         for _ in range(n):
             uk = ca.fmin(ca.fmax(ca.mtimes(design.K, xk - X_REF), -u_max), u_max)
+            if soft:
+                cols_e.append(ca.fmax(0, ca.mmax(V(xk, uk))))
             xk = F(xk, uk)
             cols_x.append(xk)
             cols_u.append(uk)
-        self.rollout = ca.Function("rollout", [x_in], [ca.horzcat(*cols_x), ca.horzcat(*cols_u)])
+        if soft:
+            cols_e.append(ca.fmax(0, ca.mmax(V(xk, cols_u[-1]))))
+        e_out = ca.vertcat(*cols_e) if soft else ca.SX(0, 1)
+        self.rollout = ca.Function(
+            "rollout", [x_in], [ca.horzcat(*cols_x), ca.horzcat(*cols_u), e_out]
+        )
 
 
 def _nlpsol_options(cfg: SolverConfig, structure: dict[str, Any]) -> tuple[str, dict[str, Any]]:
@@ -255,22 +300,34 @@ def _nlpsol_options(cfg: SolverConfig, structure: dict[str, Any]) -> tuple[str, 
     if cfg.method == "sqpmethod":
         qp_opts: dict[str, Any] = {"error_on_fail": False}
         if cfg.qpsol == "hpipm":
-            tol = {f"res_{r}_max": 1e-10 for r in "gbdm"}
-            qp_opts |= structure | {"hpipm": {"iter_max": 100} | tol}
+            # 1e-10 was out of reach: every QP ran to iter_max (2.3 ms median at N = 4);
+            # 1e-8 and 30 iterations: 0.17 ms, same solutions (measured at N = 4; at N = 20
+            # hpipm still fails on some QPs, so it stays an option, not the default).
+            tol = {f"res_{r}_max": 1e-8 for r in "gbdm"}
+            qp_opts |= structure | {"hpipm": {"iter_max": 30} | tol}
         if cfg.qpsol == "qrqp":
             # A QP that needs many active-set changes is cycling on a degenerate, indefinite
             # QP; the SQP iteration (or the backup) recovers sooner than qrqp's default of
-            # 1000 would. 100 measured best at N = 4, 20 at N = 20 (max 38 ms, not 440 ms).
+            # 1000 would: 50 at N = 4 (a stalled solve took 3.5 ms, not 6.5 ms with 100, same
+            # p99), 20 at N = 10 and 20 (N = 20 p99 5 ms, not 13 ms with 100).
+            # min_lam: a multiplier below 1e-10 counts as inactive, so qrqp no longer cycles
+            # on degenerate active sets after a warm start (the stalls of 3.5-6.5 ms went);
+            # tolerances 1e-7 (default 1e-8): p99 0.88 -> 0.56 ms at N = 4, same solutions.
             qp_opts |= {
                 "print_iter": False,
                 "print_header": False,
                 "print_info": False,
-                "max_iter": cfg.qp_max_iter,
+                "max_iter": cfg.qp_max_iter or max(20, 200 // structure["N"]),
+                "min_lam": 1e-10,
+                "dual_inf_tol": 1e-7,
+                "constr_viol_tol": 1e-7,
             }
         elif cfg.qpsol == "osqp":
             qp_opts |= {"osqp": {"verbose": False}}
         elif cfg.qpsol == "qpoases":
-            qp_opts |= {"printLevel": "none"}
+            # The shooting gaps as equalities, not as rows with lb = ub: median 0.84 -> 0.52 ms,
+            # p99 3.1 -> 2.0 ms with the real-image rows at N = 4, same solutions (measured).
+            qp_opts |= {"printLevel": "none", "enableEqualities": True}
         opts: dict[str, Any] = {
             "qpsol": cfg.qpsol,
             "qpsol_options": qp_opts,
@@ -500,15 +557,27 @@ class RobustNMPC:
             self.backup = _NlpsolBackend(
                 self.problem, backup_cfg, f"nmpc_{cfg.method}_{cfg.backup_qpsol}_n{self.layout.n}"
             )
+        self.rescue: _NlpsolBackend | None = None
+        if cfg.method == "sqpmethod" and cfg.rescue == "ipopt" and not cfg.rti:
+            # Rarely needed, slow but globalized: where full-step SQP cycles (a plan far
+            # outside the image under soft rows, a poor guess), IPOPT still converges.
+            # max_iter 5 is 100 IPOPT iterations (measured: 25-60 far outside the image).
+            rescue_cfg = replace(cfg, method="ipopt", rti=False, max_iter=5, options={})
+            self.rescue = _NlpsolBackend(
+                self.problem, rescue_cfg, f"nmpc_ipopt_rescue_n{self.layout.n}"
+            )
         self._warm_src: _NlpsolBackend | _OptiBackend = self.backend
         n = self.layout.n
         self._ro_in = np.zeros(NX)
         self._ro_x = np.zeros(NX * (n + 1))
         self._ro_u = np.zeros(NU * n)
+        self._ro_e = np.zeros(self.layout.n_vis_slack)
         self._ro_buf, self._ro_trigger = self.problem.rollout.buffer()
         self._ro_buf.set_arg(0, memoryview(self._ro_in))
         self._ro_buf.set_res(0, memoryview(self._ro_x))
         self._ro_buf.set_res(1, memoryview(self._ro_u))
+        if self._ro_e.size:
+            self._ro_buf.set_res(2, memoryview(self._ro_e))
         self._f_in = (np.zeros(NX), np.zeros(NU))
         self._f_out = np.zeros(NX)
         self._f_buf, self._f_trigger = self.problem.F.buffer()
@@ -519,6 +588,8 @@ class RobustNMPC:
         self._mid_w, self._half_w = _box(self.problem.lbw, self.problem.ubw)
         self._half_w[:NX] = 0.0  # x_0 is fixed to the measured state
         self._mid_g, self._half_g = _box(self.problem.lbg, self.problem.ubg)
+        self._scratch_w = np.empty_like(self._mid_w)
+        self._scratch_g = np.empty_like(self._mid_g)
         self._have_warm = False
         self._t_prev: float | None = None
         self._plan_u: np.ndarray | None = None
@@ -536,13 +607,15 @@ class RobustNMPC:
         x[2] = 1.5
         with _quiet_stdout():
             self.solve(x)
-            if self.backup is not None:
+            for spare in (self.backup, self.rescue):
+                if spare is None:
+                    continue
                 self._cold_start(x)
                 for key in ("x0", "lam_x0", "lam_g0", "lbx", "ubx"):
-                    self.backup.args[key][:] = self.backend.args[key]
-                self.backup.args["lbx"][:NX] = x
-                self.backup.args["ubx"][:NX] = x
-                self.backup.run()
+                    spare.args[key][:] = self.backend.args[key]
+                spare.args["lbx"][:NX] = x
+                spare.args["ubx"][:NX] = x
+                spare.run()
         self.reset()
 
     def reset(self) -> None:
@@ -612,6 +685,10 @@ class RobustNMPC:
         xn = lay.x_index(n)
         map_w[last : last + NX] = np.arange(xn.start, xn.stop)  # x_{N-1} <- x_N
         sg = lay.stage_g
+        vs = lay.vis_slack_index
+        if lay.n_vis_slack:
+            # e_k <- e_{k+1}; the new last stage is the old end of the horizon (x_N, u_{N-1}).
+            map_w[vs.start : vs.stop - 1] = np.arange(vs.start + 1, vs.stop)
         map_g = np.arange(lay.ng)
         map_g[: (n - 1) * sg] = np.arange(sg, n * sg)
         return map_w, map_g
@@ -645,6 +722,7 @@ class RobustNMPC:
     def _cold_start(self, x: np.ndarray) -> None:
         xs, us = self._rollout_feedback(x)
         self._pack(xs, us, self.backend.args["x0"])
+        self.backend.args["x0"][self.layout.vis_slack_index] = self._ro_e
         self.backend.args["lam_x0"][:] = 0.0
         self.backend.args["lam_g0"][:] = 0.0
 
@@ -652,12 +730,16 @@ class RobustNMPC:
         """The backend's last result is finite and within bounds and constraints (tolerances)."""
         # Box [lo, hi] as |v - mid| <= half (infinite sides replaced by a huge half-width);
         # NaN propagates through max and fails the comparison, so no isfinite pass is needed.
-        w, g = backend.res["x"], backend.res["g"]
-        x0 = backend.args["lbx"][:NX]
-        self._mid_w[:NX] = x0
-        bound = np.max(np.abs(w - self._mid_w) - self._half_w)
-        gap = np.max(np.abs(g - self._mid_g) - self._half_g)
-        return bool(bound <= BOUND_TOL and gap <= GAP_TOL)
+        # Preallocated scratch: this runs on every attempt of every solve.
+        tw, tg = self._scratch_w, self._scratch_g
+        self._mid_w[:NX] = backend.args["lbx"][:NX]
+        np.subtract(backend.res["x"], self._mid_w, out=tw)
+        np.abs(tw, out=tw)
+        tw -= self._half_w
+        np.subtract(backend.res["g"], self._mid_g, out=tg)
+        np.abs(tg, out=tg)
+        tg -= self._half_g
+        return bool(tw.max() <= BOUND_TOL and tg.max() <= GAP_TOL)
 
     def _terminal_value(self, x_n: np.ndarray) -> float:
         e = x_n - X_REF
@@ -704,7 +786,8 @@ class RobustNMPC:
         return round((t_s - self._t_prev) / self.config.delta_s)
 
     def _solve(self, x: np.ndarray, t_s: float | None, t0: float) -> SolveResult:
-        if x.size != NX or not np.all(np.isfinite(x)) or np.max(np.abs(x)) > MAX_STATE:
+        # One reduction: NaN fails the comparison, inf exceeds the bound.
+        if x.size != NX or not np.abs(x).max() <= MAX_STATE:
             self._have_warm = False
             steps = self._steps_since_last(t_s)
             self._t_prev = t_s
@@ -753,12 +836,17 @@ class RobustNMPC:
             self._cold_start(x)
         guess["x0"][:NX] = x
         # Attempts: the primary from the guess, the primary from the local law's rollout (a
-        # stale warm start can stall the SQP where a fresh one converges), then the backup.
+        # stale warm start can stall the SQP where a fresh one converges), the backup QP
+        # solver, then the IPOPT rescue. IPOPT second was worse: its interior multipliers
+        # then warm the next qrqp solve badly (at N = 20, 25 of 600 solves went to IPOPT at
+        # 60-80 ms each, against 4 to qpOASES; measured).
         plan: list[tuple[_NlpsolBackend | _OptiBackend, bool]] = [(self.backend, False)]
         if warm:
             plan.append((self.backend, True))
         if self.backup is not None:
             plan.append((self.backup, False))
+        if self.rescue is not None:
+            plan.append((self.rescue, False))
         iters = 0
         ok, status_text, usable = False, "", False
         backend = self.backend
@@ -799,6 +887,8 @@ class RobustNMPC:
             self._have_warm = ok or self.config.solver.rti
             self._plan_u = us
             status = SolveStatus.SOLVED if ok else SolveStatus.NOT_CONVERGED
+            slack = w[self.layout.vis_slack_index]
+            slack_px = float(slack.max()) if slack.size else 0.0
             return SolveResult(
                 u=u,
                 x_pred=xs,
@@ -813,6 +903,7 @@ class RobustNMPC:
                 message=status_text,
                 t_s=t_s,
                 solver=backend.label,
+                visibility_slack_px=max(slack_px, 0.0),
             )
         self._have_warm = False
         infeasible = "infeasible" in status_text.lower()

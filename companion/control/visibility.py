@@ -134,10 +134,16 @@ def aggregated_terms(
         edges[3].append(b_lo - b)
     out = []
     for terms in edges:
+        # Shifted by the largest term so that exp never overflows (far outside the image, or
+        # at a wild SQP iterate, exp(beta t) was inf); the value and every derivative are
+        # those of the plain log-sum-exp.
+        top = terms[0]
+        for t in terms[1:]:
+            top = ns.fmax(top, t)
         acc = 0
         for t in terms:
-            acc = acc + ns.exp(beta * t)
-        out.append(ns.log(acc) / beta)
+            acc = acc + ns.exp(beta * (t - top))
+        out.append(top + ns.log(acc) / beta)
     return out
 
 

@@ -419,11 +419,11 @@ class MavsdkLink(TelemetryWaits):
             if not all(math.isfinite(c) for c in v):
                 continue
             s = self._state
-            s.velocity_ned = (float(v[0]), float(v[1]), float(v[2]))
             p = pv.position
             s.position_ned = (float(p.north_m), float(p.east_m), float(p.down_m))
-            s.velocity_time_us = self.autopilot_time_us(now)  # MAVSDK gives no stamp here
-            s.last_velocity_local_s = now
+            v_ned = (float(v[0]), float(v[1]), float(v[2]))
+            # MAVSDK gives no stamp here: the clock's estimate at receipt
+            s.record_velocity(v_ned, self.autopilot_time_us(now), now)
 
     async def _landed_states(self) -> None:
         async for landed in self._telemetry.subscribe_landed_state():

@@ -100,6 +100,10 @@ class VehicleState:
     velocity_ned: tuple[float, float, float] | None = None  # m/s, NED
     position_ned: tuple[float, float, float] | None = None  # m, NED from the local origin
     velocity_time_us: int | None = None
+    # (time us, v NED m/s): what the frame's age is bridged with (companion.servo.odometry)
+    velocity_samples: deque[tuple[int, tuple[float, float, float]]] = field(
+        default_factory=lambda: deque(maxlen=256)
+    )
     home_amsl_m: float | None = None  # home altitude above mean sea level (m)
     last_heartbeat_local_s: float | None = None
     last_telemetry_local_s: float | None = None
@@ -109,6 +113,19 @@ class VehicleState:
     statustexts: deque[StatusText] = field(default_factory=lambda: deque(maxlen=100))
     mode_changes: deque[ModeChange] = field(default_factory=lambda: deque(maxlen=100))
     counters: LinkCounters = field(default_factory=LinkCounters)
+
+    def record_velocity(
+        self, v_ned: tuple[float, float, float], time_us: int | None, local_s: float
+    ) -> None:
+        """A velocity estimate (m/s, NED) stamped ``time_us`` (autopilot clock; None if the
+        message carried none) received at ``local_s``."""
+        self.velocity_ned = v_ned
+        self.velocity_time_us = time_us
+        self.last_velocity_local_s = local_s
+        if time_us is not None and (
+            not self.velocity_samples or time_us > self.velocity_samples[-1][0]
+        ):
+            self.velocity_samples.append((time_us, v_ned))
 
     @property
     def in_air(self) -> bool:
@@ -212,11 +229,8 @@ class TelemetryDecoder:
         v = (float(msg.vx), float(msg.vy), float(msg.vz))
         if not all(math.isfinite(c) for c in v):
             return
-        s = self.state
-        s.velocity_ned = v
-        s.position_ned = (float(msg.x), float(msg.y), float(msg.z))
-        s.velocity_time_us = stamp
-        s.last_velocity_local_s = local_s
+        self.state.position_ned = (float(msg.x), float(msg.y), float(msg.z))
+        self.state.record_velocity(v, stamp, local_s)
 
     def _on_extended_sys_state(self, msg: Any, _local_s: float, _stamp: int | None) -> None:
         self.state.landed_state = int(msg.landed_state)

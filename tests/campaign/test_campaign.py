@@ -133,8 +133,8 @@ def test_small_campaign_runs_every_flight_without_hang_and_handles_every_fault(c
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=False,
-    reason="issue 7: some flights within w_bar still cross a bound in the truth log "
-    "(velocity by up to 0.1 m/s, the target's edge by pixels): the SITL's attitude loop lag",
+    reason="issue 7: a flight starting low (< 2 m) near the image edge with 80 ms of camera "
+    "latency can still push a point past the image edge (the velocity crossings are gone)",
 )
 def test_small_campaign_has_no_violation_within_w_bar(ci_campaign):
     last, report, _ = ci_campaign

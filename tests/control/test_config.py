@@ -59,6 +59,12 @@ def test_paper_experiment_is_expressible() -> None:
         ({"solver": {"method": "snopt"}}, "control.solver.method"),
         ({"horizon_s": 0.45}, "control.horizon_s"),
         ({"tuning": 1}, "control.tuning"),
+        ({"solver": {"qp_max_iter": 0}}, "control.solver.qp_max_iter"),
+        ({"solver": {"rescue": "snopt"}}, "control.solver.rescue"),
+        (
+            {"visibility": {"enabled": True, "margin_px": 60, "slack_weight": 0}},
+            "control.visibility.slack_weight",
+        ),
     ],
 )
 def test_errors_name_the_dotted_key(patch: dict, key: str) -> None:
@@ -75,3 +81,11 @@ def test_visibility_without_camera_section_is_an_error() -> None:
     with pytest.raises(ProfileError) as err:
         control_from_mapping(doc)
     assert err.value.key == "camera"
+
+
+def test_soft_visibility_and_the_rescue_are_on_in_the_sitl_profile() -> None:
+    control, _ = load_control_profile(PROFILE)
+    assert control.visibility.soft and control.visibility.slack_weight > 0
+    assert control.solver.rescue == "ipopt"
+    # qrqp's per-QP iteration limit follows N unless the profile fixes it.
+    assert control.solver.qp_max_iter is None

@@ -15,7 +15,7 @@ def test_compiled_library_is_cached(paper_config, design, tmp_path) -> None:
     cfg = with_solver(paper_config, cache_dir=str(tmp_path))
     a = RobustNMPC(cfg, design)
     libs = sorted(tmp_path.glob("*.so"))
-    assert a.compiled and len(libs) == 2  # the solver and its backup
+    assert a.compiled and len(libs) == 3  # the solver, its backup and the IPOPT rescue
     mtimes = [p.stat().st_mtime_ns for p in libs]
     b = RobustNMPC(cfg, design)
     assert b.compiled and sorted(tmp_path.glob("*.so")) == libs

@@ -182,3 +182,16 @@ def test_a_design_for_other_numbers_is_refused(paper_config, design) -> None:
         RobustNMPC(other, design)
     with pytest.raises(ValueError, match="other profile numbers"):
         RobustNMPC(paper_config, design, z_star=1.35)
+
+
+def test_the_ipopt_rescue_answers_when_every_sqp_attempt_fails(paper_config, design) -> None:
+    # One SQP iteration cannot converge from a cold start at s(0): the primary always fails.
+    starved = with_solver(paper_config, max_iter=1, backup_qpsol="none")
+    with_rescue = RobustNMPC(starved, design)
+    without = RobustNMPC(with_solver(starved, rescue="none"), design)
+    ref = RobustNMPC(with_solver(paper_config, method="ipopt"), design)
+    b = without.solve(S0)
+    assert b.status != SolveStatus.SOLVED
+    a = with_rescue.solve(S0)
+    assert a.status == SolveStatus.SOLVED and not a.used_fallback and a.solver == "ipopt"
+    np.testing.assert_allclose(a.u, ref.solve(S0).u, atol=1e-6)

@@ -3,11 +3,19 @@
 from __future__ import annotations
 
 import math
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from companion.servo import VerticalLag, brake_input, predict_settled
+from companion.servo import (
+    VerticalLag,
+    brake_input,
+    bridge_features,
+    displacement_ned,
+    predict_settled,
+)
 
 Z_STAR = 1.0
 TAU = np.array([0.1, 0.1, 0.05])
@@ -100,3 +108,37 @@ def test_the_brake_input_opposes_the_velocity_within_u():
     u = brake_input(x, u_max)
     np.testing.assert_allclose(u, [-0.4, 0.2, -2.0, 0.0])
     assert np.all(brake_input(np.zeros(7), u_max) == 0.0)
+
+
+def test_displacement_integrates_the_velocity_samples():
+    samples = [(0, (0.0, 0.0, 0.0)), (100_000, (1.0, -2.0, 0.5)), (200_000, (1.0, -2.0, 0.5))]
+    # 0..0.1 s a ramp (mean half), then constant; past the newest sample it is held.
+    np.testing.assert_allclose(displacement_ned(samples, 0, 200_000), [0.15, -0.3, 0.075])
+    np.testing.assert_allclose(
+        displacement_ned(samples, 50_000, 100_000), [0.0375, -0.075, 0.01875]
+    )
+    np.testing.assert_allclose(displacement_ned(samples, 200_000, 300_000), [0.1, -0.2, 0.05])
+    np.testing.assert_allclose(displacement_ned(samples, 300_000, 300_000), 0.0)
+    assert np.all(displacement_ned([], 0, 100_000) == 0.0)
+
+
+@pytest.mark.parametrize(
+    ("then", "move", "yaw_then", "yaw_now"),
+    [
+        ((-1.0, -0.6, -3.0), (0.05, 0.03, 0.04), -0.174, -0.150),
+        ((0.8, -0.4, -2.2), (-0.04, 0.02, -0.03), 0.5, 0.47),
+        ((0.1, 0.2, -1.1), (0.0, 0.0, 0.0), -3.1, 3.1),  # across +-pi
+    ],
+)
+def test_bridged_features_are_the_features_where_the_vehicle_went(then, move, yaw_then, yaw_now):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "vision"))
+    from test_vision_moments import s_of_pose
+
+    now = tuple(a + b for a, b in zip(then, move, strict=True))
+    s_then = s_of_pose(then, yaw=yaw_then)
+    s_now = s_of_pose(now, yaw=yaw_now)
+    bridged = bridge_features(s_then, np.array(move), yaw_then, yaw_now, 1.0)
+    np.testing.assert_allclose(bridged[:3], s_now[:3], atol=1e-9)
+    assert math.remainder(bridged[3] - s_now[3], math.pi / 2) == pytest.approx(0.0, abs=1e-9)
+    if move != (0.0, 0.0, 0.0):  # without the bridge the frame's s is off by the motion
+        assert np.max(np.abs(s_then[:3] - s_now[:3])) > 0.02
