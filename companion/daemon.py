@@ -26,9 +26,9 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from companion.control import design as design_file
-from companion.control.model import X_REF
 from companion.control.nmpc import RobustNMPC, SolveResult
 from companion.control.setpoints import thrust_per_mass
+from companion.desired import desired_features
 from companion.flight_log import FlightLog
 from companion.link.config import with_instance
 from companion.link.errors import LinkError, ProfileMismatchError
@@ -194,7 +194,8 @@ class Companion:
     def _build_nmpc(self) -> RobustNMPC:
         p = self.profile
         d = design_file.load(p.control.design_file, p.control, p.desired.height_m)
-        return RobustNMPC(p.control, d, p.desired.height_m, p.desired.yaw_rad)
+        x_ref = np.concatenate([desired_features(p.desired), np.zeros(3)])
+        return RobustNMPC(p.control, d, p.desired.height_m, p.desired.yaw_rad, x_ref=x_ref)
 
     def _spawn(self, coro: Any, name: str) -> asyncio.Task[Any]:
         task = asyncio.create_task(coro, name=name)
@@ -541,7 +542,7 @@ class Companion:
         if rate <= 0 or now_us - self._last_report_us < 1e6 / rate or self.nmpc is None:
             return
         self._last_report_us = now_us
-        e = x - X_REF
+        e = x - self.nmpc.x_ref
         values = {
             "s1": x[0],
             "s2": x[1],

@@ -23,7 +23,8 @@ class DesiredConfig:
     ``a_star_m2`` is the moment a* (m^2, metric image plane) at the desired pose; null means
     it is computed from the target geometry, a number means it was measured there.
     ``taught_file``: a file written by ``companion teach`` (relative paths are relative to the
-    profile); its a* and s4* replace the values computed from the target geometry. Give at
+    profile); its a* and s4* replace the values computed from the target geometry, and its
+    (s1*, s2*) are what the servo converges to (:func:`desired_features`). Give at
     most one of ``a_star_m2`` and ``taught_file``.
     """
 
@@ -81,3 +82,13 @@ def load_taught(path: str | Path) -> TaughtPose:
     if not (math.isfinite(a_star) and a_star > 0) or frames < 1:
         raise ProfileError(key, f"{path}: a_star_m2 must be > 0 and frames >= 1")
     return TaughtPose(a_star, s_star, frames)  # type: ignore[arg-type]
+
+
+def desired_features(desired: DesiredConfig) -> tuple[float, float, float, float]:
+    """s* the servo converges to: (0, 0, 1, 0) over the target's centre, or, with a taught
+    pose, its measured (s1*, s2*) with s3* = 1 (a* was measured there) and s4* = 0 (its s4 is
+    the offset the feature model subtracts)."""
+    if desired.taught_file is None:
+        return (0.0, 0.0, 1.0, 0.0)
+    s_star = load_taught(desired.taught_file).s_star
+    return (s_star[0], s_star[1], 1.0, 0.0)

@@ -88,14 +88,14 @@ class Design:
     fingerprint: str
     inputs: dict[str, Any] = field(default_factory=dict)
 
-    def in_terminal_set(self, x: np.ndarray) -> bool:
+    def in_terminal_set(self, x: np.ndarray, x_ref: np.ndarray = X_REF) -> bool:
         """``|x - xr|_P <= eps`` for a state x (7,)."""
-        e = np.asarray(x, dtype=float) - X_REF
+        e = np.asarray(x, dtype=float) - x_ref
         return bool(e @ self.P @ e <= self.eps**2)
 
-    def feedback(self, x: np.ndarray, u_max: np.ndarray) -> np.ndarray:
+    def feedback(self, x: np.ndarray, u_max: np.ndarray, x_ref: np.ndarray = X_REF) -> np.ndarray:
         """The local law ``u = K (x - xr)`` saturated to U: the dual mode and the fallback."""
-        u = self.K @ (np.asarray(x, dtype=float) - X_REF)
+        u = self.K @ (np.asarray(x, dtype=float) - x_ref)
         return np.clip(u, -u_max, u_max)
 
 

@@ -133,6 +133,7 @@ class _Problem:
         z_star: float,
         desired_yaw: float,
         stage_local: bool = False,
+        x_ref: np.ndarray = X_REF,
     ):
         n = config.n_steps
         self.config = config
@@ -205,7 +206,7 @@ class _Problem:
             # x_0's bounds are overwritten with the measured state at each solve.
             lbw += [-design.bounds[k], -u_max]
             ubw += [design.bounds[k], u_max]
-            e = X[k] - X_REF
+            e = X[k] - x_ref
             J += config.delta_s * (ca.bilin(Q, e, e) + ca.bilin(R, U[k], U[k]))
             x_next = F(X[k], U[k])
             if carry and k == n - 1:
@@ -227,7 +228,7 @@ class _Problem:
                 leq_zero(V(x_next, U[k]), nvis)
         if V is not None and not stage_local:
             leq_zero(V(X[n], U[n - 1]) - E[n], nvis)
-        e_n = X[n] - X_REF
+        e_n = X[n] - x_ref
         if mode == "penalty" and not carry:
             sigma = ca.SX.sym("sigma")
             w.append(sigma)
@@ -281,7 +282,7 @@ class _Problem:
         xk = x_in
         cols_x, cols_u, cols_e = [xk], [], []
         for _ in range(n):
-            uk = ca.fmin(ca.fmax(ca.mtimes(design.K, xk - X_REF), -u_max), u_max)
+            uk = ca.fmin(ca.fmax(ca.mtimes(design.K, xk - x_ref), -u_max), u_max)
             if soft:
                 cols_e.append(ca.fmax(0, ca.mmax(V(xk, uk))))
             xk = F(xk, uk)
@@ -529,9 +530,11 @@ class RobustNMPC:
         z_star: float | None = None,
         desired_yaw_rad: float = 0.0,
         name: str | None = None,
+        x_ref: np.ndarray | None = None,
     ):
         self.config = config
         self.design = design
+        self.x_ref = np.array(X_REF if x_ref is None else x_ref, dtype=float)
         self.z_star = float(design.inputs.get("z_star", 1.0) if z_star is None else z_star)
         want = fingerprint(design_inputs(config, self.z_star))
         if design.fingerprint != want:
@@ -542,7 +545,9 @@ class RobustNMPC:
         self.u_max = config.bounds.u_max
         cfg = config.solver
         hpipm = cfg.method == "sqpmethod" and "hpipm" in (cfg.qpsol, cfg.backup_qpsol)
-        self.problem = _Problem(config, design, self.z_star, desired_yaw_rad, stage_local=hpipm)
+        self.problem = _Problem(
+            config, design, self.z_star, desired_yaw_rad, stage_local=hpipm, x_ref=self.x_ref
+        )
         self.layout = self.problem.layout
         solver_name = name or f"nmpc_{cfg.method}_{cfg.qpsol}_n{self.layout.n}"
         if cfg.method == "opti_ipopt":
@@ -603,7 +608,7 @@ class RobustNMPC:
     def warmup(self) -> None:
         """Throw-away solves (primary and backup) so the first real one pays no first-call
         costs; qpOASES prints its banner on first use, hence the silenced stdout."""
-        x = X_REF.copy()
+        x = self.x_ref.copy()
         x[2] = 1.5
         with _quiet_stdout():
             self.solve(x)
@@ -629,7 +634,7 @@ class RobustNMPC:
         """``K (x - xr)`` saturated to U (zero input if x is not finite)."""
         if not np.all(np.isfinite(x)):
             return np.zeros(NU)
-        return self.design.feedback(x, self.u_max)
+        return self.design.feedback(x, self.u_max, self.x_ref)
 
     def _fallback(self, x: np.ndarray, steps: int) -> tuple[np.ndarray, str]:
         """The last plan's input for now if it still covers now (the candidate solution of
@@ -658,7 +663,7 @@ class RobustNMPC:
         body[:, NX:] = us
         out[lay.x_index(lay.n)] = xs[lay.n]
         if lay.has_slack:
-            e = xs[lay.n] - X_REF
+            e = xs[lay.n] - self.x_ref
             out[lay.slack_index] = max(0.0, float(e @ self.design.P @ e) - self.design.eps**2)
             if lay.carry:
                 out[-1] = out[lay.slack_index]
@@ -711,7 +716,7 @@ class RobustNMPC:
             lam_x = lam_x[map_w]
             lam_g = lam_g[map_g]
         if self.layout.has_slack:
-            e = w[x_n] - X_REF
+            e = w[x_n] - self.x_ref
             w[self.layout.slack_index] = max(0.0, float(e @ self.design.P @ e) - self.design.eps**2)
             if self.layout.carry:
                 w[-1] = w[self.layout.slack_index]
@@ -742,7 +747,7 @@ class RobustNMPC:
         return bool(tw.max() <= BOUND_TOL and tg.max() <= GAP_TOL)
 
     def _terminal_value(self, x_n: np.ndarray) -> float:
-        e = x_n - X_REF
+        e = x_n - self.x_ref
         return float(e @ self.design.P @ e)
 
     # ---------------------------------------------------------------- the step
@@ -806,7 +811,7 @@ class RobustNMPC:
                 message="state not finite or not (7,)",
                 t_s=t_s,
             )
-        inside = self.design.in_terminal_set(x)
+        inside = self.design.in_terminal_set(x, self.x_ref)
         if inside and self.config.dual_mode:
             xs, us = self._rollout_feedback(x)
             self._have_warm = False

@@ -15,6 +15,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -108,18 +109,25 @@ def test_a_companion_with_the_wrong_key_cannot_move_the_vehicle(tmp_path: Path):
     assert max(np.abs(truth[c]).max() for c in ("vx", "vy", "vz")) < 0.01
 
 
-def test_daemon_from_the_ground_against_arducopter(tmp_path: Path):
-    profile = derived_profile(
-        tmp_path,
-        {"link.autopilot": "auto", "supervisor.auto": True, "control.output.mode": "attitude"},
-    )
-    res = fly(
+def fly_from_the_ground_against_arducopter(
+    tmp_path: Path, overrides: dict[str, Any], timeout_s: float
+) -> Any:
+    """The companion with the profile ``overrides`` against a landed ArduPilot personality."""
+    return fly(
         tmp_path / "flight",
         scenario="ground",
-        profile=profile,
+        profile=derived_profile(tmp_path, overrides),
         speed=SPEED,
-        timeout_s=150,
+        timeout_s=timeout_s,
         sitl_args=("--autopilot", "ardupilot"),
+    )
+
+
+def test_daemon_from_the_ground_against_arducopter(tmp_path: Path):
+    res = fly_from_the_ground_against_arducopter(
+        tmp_path,
+        {"link.autopilot": "auto", "supervisor.auto": True, "control.output.mode": "attitude"},
+        timeout_s=150,
     )
     assert res.companion_exit == 0, res.companion
     order = [transition_time(res.companion, s) for s in ("arming", "taking_off", "servoing")]
@@ -134,16 +142,10 @@ def test_daemon_from_the_ground_against_arducopter(tmp_path: Path):
 def test_mavsdk_companion_refuses_an_ardupilot_vehicle_at_connect(tmp_path: Path):
     """``link.autopilot: auto`` cannot be refused when the profile loads: the HEARTBEAT ends
     the connect with an error naming both keys, and the vehicle is never armed."""
-    profile = derived_profile(
-        tmp_path, {"link.backend": "mavsdk", "link.autopilot": "auto", "supervisor.auto": True}
-    )
-    res = fly(
-        tmp_path / "flight",
-        scenario="ground",
-        profile=profile,
-        speed=SPEED,
+    res = fly_from_the_ground_against_arducopter(
+        tmp_path,
+        {"link.backend": "mavsdk", "link.autopilot": "auto", "supervisor.auto": True},
         timeout_s=60,
-        sitl_args=("--autopilot", "ardupilot"),
     )
     assert not res.hung, res.notes
     assert res.companion_exit == 2  # the profile does not fit the vehicle found
