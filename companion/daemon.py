@@ -141,6 +141,7 @@ class Companion:
         self._engaged = profile.supervisor.auto  # a GCS start/stop command changes it
         self._tasks: set[asyncio.Task[Any]] = set()
         self._pending_latency: int | None = None  # capture time of the features being sent
+        self._tick_on_frame = False  # the running tick was triggered by a new frame
         self._last_solved_frame = -1
         self._last_report_us = -(10**12)
         self._started = (time.monotonic(), time.process_time())
@@ -288,6 +289,7 @@ class Companion:
                 continue
             self._new_feature = False
             last_tick = now
+            self._tick_on_frame = fresh
             action = await self._tick(now)
             if action == Action.EXIT:
                 self._finish()
@@ -406,7 +408,9 @@ class Companion:
         # A velocity target starts from the measured velocity: the autopilot's velocity loop
         # closes on that, not on the NMPC's lag-settled one.
         sp = self._setpoint(u, x_measured, yaw)
-        if feat.frame_number != self._last_solved_frame:  # a fresh frame, not a re-used one
+        # Latency is that of a tick a new frame triggered; a tick on the deadline or at a
+        # transition (the first servo tick) flies the last features but waited for no frame.
+        if self._tick_on_frame and feat.frame_number != self._last_solved_frame:
             self._pending_latency = feat.capture_time_us
             self._last_solved_frame = feat.frame_number
         self.link.set_setpoint(sp)
