@@ -18,9 +18,18 @@ from flightlib import derived_profile, fly
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
 
+# Velocity output: the autopilot's velocity loop adds a tilt of its own to the feed-forward's,
+# which the real-image rows (planned through the attitude h implies) do not see; the 60 px
+# margin then leaves 1-3 px, sometimes less. 100 px (25 px of the stream) leaves about 13 px.
+MARGIN_PX = {"attitude": 60, "velocity": 100}
+
+
 @pytest.mark.parametrize("mode", ["attitude", "velocity"])
 def test_paper_scenario_converges_inside_the_bounds(tmp_path: Path, mode: str):
-    profile = derived_profile(tmp_path, {"control.output.mode": mode})
+    profile = derived_profile(
+        tmp_path,
+        {"control.output.mode": mode, "control.visibility.margin_px": MARGIN_PX[mode]},
+    )
     res = fly(tmp_path, profile=profile, speed=2.0, timeout_s=120)
     assert not res.hung, res.notes
     assert res.companion_exit == 0
