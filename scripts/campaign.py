@@ -580,7 +580,8 @@ def judge_flight(res: Any, draw: FlightDraw, record: dict[str, Any], lim: DrawLi
 
 
 class InstancePool:
-    """--instance numbers for parallel flights: never two of ours on the same ports."""
+    """--instance numbers for parallel flights: never two of ours on the same ports (instances
+    40 or 100 apart share one: 14540+n / 14580+n, 5600+n / 5700+n)."""
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
@@ -591,7 +592,9 @@ class InstancePool:
         with self._lock:
             for _ in range(500):
                 n = self._rng.randint(20, 190)
-                if n not in self._used and all(_port_free(b + n) for b in BASE_PORTS):
+                ports = {b + n for b in BASE_PORTS}
+                taken = {b + m for b in BASE_PORTS for m in self._used}
+                if not ports & taken and all(_port_free(p) for p in ports):
                     self._used.add(n)
                     return n
         raise RuntimeError("no free instance ports")

@@ -41,10 +41,15 @@ def _port_free(port: int) -> bool:
 
 
 def free_instance(rng: random.Random | None = None) -> int:
-    """An --instance number whose UDP ports are all free right now."""
+    """An --instance number whose UDP ports are all free right now.
+
+    Drawn from 41..80: instance n uses 14540+n (companion) and 14580+n (SITL), so instances 40
+    apart share a port, and one flight's SITL could take the port of another flight's companion
+    while it restarts (seen in the campaign). Within 40 consecutive numbers, and clear of
+    instance 0's ports, no two instances collide."""
     rng = rng or random.Random()
     for _ in range(200):
-        n = rng.randint(20, 190)
+        n = rng.randint(41, 80)
         if all(_port_free(b + n) for b in BASE_PORTS):
             return n
     raise RuntimeError("no free instance ports")
