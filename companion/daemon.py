@@ -377,7 +377,8 @@ class Companion:
             self.link.set_setpoint(self._hold_setpoint())
             return
         yaw = yaw_of(st.attitude.q)
-        x = x_measured = state_vector(feat.s, st.velocity_ned, yaw)
+        x_measured = state_vector(feat.s, st.velocity_ned, yaw)
+        x = x_measured.copy()
         cfg = self.profile
         if cfg.servo.predict_latency:
             z = cfg.desired.height_m

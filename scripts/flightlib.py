@@ -55,6 +55,19 @@ def free_instance(rng: random.Random | None = None) -> int:
     raise RuntimeError("no free instance ports")
 
 
+def terminate(proc: subprocess.Popen[str], timeout: float) -> bool:
+    """SIGTERM a running process and wait ``timeout`` s, then SIGKILL; False if killed."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+            return False
+    return True
+
+
 class _Proc:
     """A child process whose output is collected (and echoed if ``echo``) line by line."""
 
@@ -91,13 +104,7 @@ class _Proc:
         return None
 
     def stop(self, timeout: float = 10.0) -> int | None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+        terminate(self.proc, timeout)
         return self.proc.returncode
 
 

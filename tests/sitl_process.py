@@ -9,7 +9,6 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import signal
 import subprocess
 import sys
 import threading
@@ -17,7 +16,7 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 
-from flightlib import PROFILE, ROOT, free_instance
+from flightlib import PROFILE, ROOT, free_instance, terminate
 
 __all__ = ["PROFILE", "ROOT", "SitlProcess", "free_instance", "running_sitl", "start_sitl"]
 
@@ -44,14 +43,8 @@ class SitlProcess:
 
     def stop(self, timeout: float = 10.0) -> dict | None:
         """SIGTERM, wait, return the ``stopped`` summary line (or None if it had to be killed)."""
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-                return None
+        if not terminate(self.proc, timeout):
+            return None
         for line in reversed(self.lines):
             with contextlib.suppress(ValueError):
                 doc = json.loads(line)

@@ -761,28 +761,39 @@ class RobustNMPC:
             return self._solve(np.asarray(x, dtype=float).reshape(-1), t_s, t0)
         except Exception as exc:  # the control loop must keep going, whatever happened
             log.exception("NMPC solve raised; using the fallback")
-            self._have_warm = False
             xx = np.asarray(x, dtype=float).reshape(-1)
-            steps = self._steps_since_last(t_s)
-            self._t_prev = t_s
-            if xx.size == NX:
-                u, kind = self._fallback(xx, steps)
-            else:
-                u, kind = np.zeros(NU), "zero"
-            return SolveResult(
-                u=u,
-                x_pred=None,
-                u_pred=None,
-                status=SolveStatus.FAILED,
-                iterations=0,
-                solve_time_s=time.perf_counter() - t0,
-                in_terminal_set=False,
-                hard_terminal_ok=False,
-                used_fallback=True,
-                fallback=kind,
-                message=repr(exc),
-                t_s=t_s,
-            )
+            return self._fallback_result(xx, t_s, t0, SolveStatus.FAILED, repr(exc))
+
+    def _fallback_result(
+        self,
+        x: np.ndarray,
+        t_s: float | None,
+        t0: float,
+        status: SolveStatus,
+        message: str,
+        iterations: int = 0,
+        inside: bool = False,
+    ) -> SolveResult:
+        """The answer when no plan is usable: the last plan's next input, else K (x - xr)
+        saturated (zero for a state that is not a finite (7,))."""
+        self._have_warm = False
+        steps = self._steps_since_last(t_s)
+        self._t_prev = t_s
+        u, kind = self._fallback(x if x.size == NX else np.full(NX, np.nan), steps)
+        return SolveResult(
+            u=u,
+            x_pred=None,
+            u_pred=None,
+            status=status,
+            iterations=iterations,
+            solve_time_s=time.perf_counter() - t0,
+            in_terminal_set=inside,
+            hard_terminal_ok=False,
+            used_fallback=True,
+            fallback=kind,
+            message=message,
+            t_s=t_s,
+        )
 
     def _steps_since_last(self, t_s: float | None) -> int:
         """Sampling intervals since the previous call (1 when times are not given)."""
@@ -793,24 +804,8 @@ class RobustNMPC:
     def _solve(self, x: np.ndarray, t_s: float | None, t0: float) -> SolveResult:
         # One reduction: NaN fails the comparison, inf exceeds the bound.
         if x.size != NX or not np.abs(x).max() <= MAX_STATE:
-            self._have_warm = False
-            steps = self._steps_since_last(t_s)
-            self._t_prev = t_s
-            u, kind = self._fallback(x if x.size == NX else np.full(NX, np.nan), steps)
-            return SolveResult(
-                u=u,
-                x_pred=None,
-                u_pred=None,
-                status=SolveStatus.INVALID_INPUT,
-                iterations=0,
-                solve_time_s=time.perf_counter() - t0,
-                in_terminal_set=False,
-                hard_terminal_ok=False,
-                used_fallback=True,
-                fallback=kind,
-                message="state not finite or not (7,)",
-                t_s=t_s,
-            )
+            status = SolveStatus.INVALID_INPUT
+            return self._fallback_result(x, t_s, t0, status, "state not finite or not (7,)")
         inside = self.design.in_terminal_set(x, self.x_ref)
         if inside and self.config.dual_mode:
             xs, us = self._rollout_feedback(x)
@@ -884,8 +879,8 @@ class RobustNMPC:
             ok, usable = False, True
         else:
             w, cost = backend.res["x"], math.nan
-        self._t_prev = t_s
         if usable:
+            self._t_prev = t_s
             xs, us = self._unpack(w.copy())
             u = np.clip(us[0], -self.u_max, self.u_max)
             # An unconverged iterate is no basis for the next warm start.
@@ -910,23 +905,9 @@ class RobustNMPC:
                 solver=backend.label,
                 visibility_slack_px=max(slack_px, 0.0),
             )
-        self._have_warm = False
         infeasible = "infeasible" in status_text.lower()
-        u, kind = self._fallback(x, steps)
-        return SolveResult(
-            u=u,
-            x_pred=None,
-            u_pred=None,
-            status=SolveStatus.INFEASIBLE if infeasible else SolveStatus.FAILED,
-            iterations=iters,
-            solve_time_s=time.perf_counter() - t0,
-            in_terminal_set=inside,
-            hard_terminal_ok=False,
-            used_fallback=True,
-            fallback=kind,
-            message=status_text,
-            t_s=t_s,
-        )
+        status = SolveStatus.INFEASIBLE if infeasible else SolveStatus.FAILED
+        return self._fallback_result(x, t_s, t0, status, status_text, iters, inside)
 
 
 def with_solver(config: ControlConfig, **changes: Any) -> ControlConfig:

@@ -33,6 +33,8 @@ class TelemetryWaits(VehicleLink):
     clock: AutopilotClock
     _sinks: list[AttitudeSink]
     _tasks: set[asyncio.Task[Any]]
+    setpoints_sent: int
+    stream_started_us: int | None
 
     def autopilot_time_us(self, local_s: float | None = None) -> int | None:
         return self.clock.estimate(time.monotonic() if local_s is None else local_s)
@@ -55,6 +57,22 @@ class TelemetryWaits(VehicleLink):
         self._tasks.discard(task)
         if not task.cancelled() and task.exception() is not None:
             log.error("link task %s failed: %r", task.get_name(), task.exception())
+
+    async def _wait_primed(self, min_sent: int) -> None:
+        """Until ``offboard_prime_s`` (autopilot s) of setpoints, and at least ``min_sent``,
+        have been streamed; gives up quietly after twice that plus 1 s (the mode request then
+        tells whether the autopilot agrees)."""
+        started = self.stream_started_us
+
+        def primed() -> bool:
+            now = self.autopilot_time_us()
+            if started is None or now is None:
+                return self.setpoints_sent >= min_sent
+            enough = now - started >= self.cfg.offboard_prime_s * 1e6
+            return enough and self.setpoints_sent >= min_sent
+
+        with contextlib.suppress(TimeoutError):
+            await self._wait_for(primed, self.cfg.offboard_prime_s * 2 + 1.0)
 
     async def _wait_for(self, predicate: Callable[[], bool], timeout_s: float) -> None:
         """Wait (on received messages) until ``predicate()``; TimeoutError after ``timeout_s``."""

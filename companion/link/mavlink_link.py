@@ -570,16 +570,7 @@ class MavlinkLink(TelemetryWaits):
             raise NoSetpointError(
                 "start_offboard needs a streamed setpoint: call set_setpoint first"
             )
-        started = self.stream_started_us
-
-        def primed() -> bool:
-            now = self.autopilot_time_us()
-            if started is None or now is None:
-                return self.setpoints_sent >= 2
-            return now - started >= self.cfg.offboard_prime_s * 1e6 and self.setpoints_sent >= 2
-
-        with contextlib.suppress(TimeoutError):
-            await self._wait_for(primed, self.cfg.offboard_prime_s * 2 + 1.0)
+        await self._wait_primed(2)
         if not self.streaming:
             raise NoSetpointError("setpoint streaming stopped before OFFBOARD was requested")
         copter = arducopter(self.modes)
