@@ -147,8 +147,10 @@ def test_warm_start_is_the_shifted_previous_solution(paper_nmpc) -> None:
     paper_nmpc.reset()
     first = paper_nmpc.solve(S0, t_s=0.0)
     paper_nmpc._shift_warm_start(1)
-    xs, us = paper_nmpc._unpack(paper_nmpc.backend.args["x0"])
-    np.testing.assert_allclose(xs[:-1], first.x_pred[1:])
+    a = paper_nmpc.backend.args
+    xs, us = paper_nmpc._unpack(a["x0"], a["p"])
+    # x_0 is the parameter (the next measurement sets it); x_1.. are the shifted plan.
+    np.testing.assert_allclose(xs[1:-1], first.x_pred[2:])
     np.testing.assert_allclose(us[:-1], first.u_pred[1:])
 
     # Over a closed loop, warm starts need fewer iterations than cold starts, same inputs.
