@@ -29,7 +29,10 @@ vision:                         # pixel sizes are in delivered (binned) pixels
     kind: video                 # cv2.VideoCapture (FFmpeg decodes H.264 RTSP)
     uri: rtsp://192.168.144.25:8554/main.264   # CALIBRATE: your camera's URL; or /dev/video0
     timeout_s: 1.0              # no frame this long: the supervisor sees the target as lost
-    capture_latency_s: 0.1      # CALIBRATE: RTSP/H.264 adds about 100 ms (MEASURED.md)
+    capture_latency_s: 0.1      # CALIBRATE: the stream's *minimum* latency, exposure to read()
+                                # (RTSP/H.264 adds about 100 ms, its fastest frames less)
+    timestamps: stream          # capture = PTS mapped onto the autopilot clock - the above;
+                                # `arrival`: read time - a typical latency (carries the jitter)
     realtime: true
   detector:
     polarity: bright            # white discs on a darker floor

@@ -28,7 +28,9 @@ vision:                         # pixel sizes are in delivered (binned) pixels
     kind: video                 # cv2.VideoCapture
     uri: /dev/video0            # V4L2 device; or "0", or an RTSP URL (rtsp://HOST:8554/PATH)
     timeout_s: 1.0              # no frame this long: the supervisor sees the target as lost
-    capture_latency_s: 0.03     # CALIBRATE: exposure to read time; frames are stamped now - this
+    capture_latency_s: 0.03     # CALIBRATE: the stream's *minimum* latency, exposure to read()
+    timestamps: stream          # capture = PTS (V4L2 buffer time) mapped onto the autopilot clock
+                                # - capture_latency_s; `arrival`: read time - a typical latency
     realtime: true
   detector:
     polarity: bright            # white discs on a darker floor

@@ -62,7 +62,9 @@ desired:
 
 vision:                        # pixel sizes below are in streamed (binned) pixels
   source:
-    kind: sitl_udp             # or `video` with `uri:` (device "0", /dev/video0, rtsp://..., file)
+    kind: sitl_udp             # or `video` with `uri:` (device "0", /dev/video0, rtsp://..., file),
+                               # `capture_latency_s` (the stream's minimum latency) and
+                               # `timestamps: stream | arrival` (companion/vision/config.py)
     host: 127.0.0.1
     port: 5600                 # the SITL's camera.frame_port
     timeout_s: 1.0

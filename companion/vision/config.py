@@ -123,10 +123,19 @@ class SourceConfig:
     """Where frames come from (``vision.source``).
 
     ``sitl_udp``: the SITL's frame protocol (docs/frame-protocol.md) received on
-    ``host:port``. ``video``: ``cv2.VideoCapture(uri)`` with ``uri`` a V4L2 device index
-    ("0") or path, an RTSP/UDP/HTTP URL or a video file; its frames are timestamped with
-    the autopilot clock at read time minus ``capture_latency_s``; files are replayed at their
-    frame rate when ``realtime``. ``timeout_s`` bounds the wait for each frame.
+    ``host:port``; its frames carry their capture time. ``video``: ``cv2.VideoCapture(uri)``
+    with ``uri`` a V4L2 device index ("0") or path, an RTSP/UDP/HTTP URL or a video file;
+    files are replayed at their frame rate when ``realtime``. ``timeout_s`` (s) bounds the
+    wait for each frame.
+
+    How ``video`` frames get their capture time (autopilot clock), ``timestamps``:
+    ``stream`` (default): from each frame's presentation timestamp, mapped onto the autopilot
+    clock by the smallest arrival - PTS of the last 20 s (companion/vision/stream_clock.py),
+    and ``capture_latency_s`` (s) is the stream's *minimum* latency, exposure to ``read()``
+    returning (the fastest frame's, not the typical one); a stream without usable PTS falls
+    back to ``arrival`` with a warning. ``arrival``: the autopilot clock when ``read()``
+    returns minus ``capture_latency_s``, then the stream's *typical* latency, so every frame
+    carries the stream's jitter (tens of ms through FFmpeg).
     """
 
     kind: Literal["sitl_udp", "video"] = "sitl_udp"
@@ -135,6 +144,7 @@ class SourceConfig:
     uri: str | None = None
     timeout_s: float = field(default=1.0, metadata=positive())
     capture_latency_s: float = field(default=0.0, metadata=non_negative())
+    timestamps: Literal["stream", "arrival"] = "stream"
     realtime: bool = True
 
     def __post_init__(self) -> None:

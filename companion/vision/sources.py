@@ -14,8 +14,8 @@ def make_frame_source(
 ) -> SitlUdpFrameSource | VideoCaptureSource:
     """An unopened source: ``async with make_frame_source(...) as frames: ...``.
 
-    ``clock_us`` (thread-safe, us on the autopilot's clock) stamps frames that carry no
-    capture time of their own (``video``); the SITL's frames carry theirs.
+    ``clock_us`` (thread-safe, us on the autopilot's clock) times the arrival of frames that
+    carry no capture time of their own (``video``); the SITL's frames carry theirs.
     """
     src = vision.source
     color = vision.detector.polarity == "color"
@@ -28,6 +28,7 @@ def make_frame_source(
         camera.sensor_px,
         timeout_s=src.timeout_s,
         capture_latency_s=src.capture_latency_s,
+        timestamps=src.timestamps,
         realtime=src.realtime,
         color=color,
     )

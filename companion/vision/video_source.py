@@ -2,8 +2,13 @@
 
 Capture runs in a worker thread (``read()`` blocks for up to a frame period, or longer on a
 stalled stream) and hands over only its newest frame: the controller wants the latest image,
-never a queue of old ones. Frames carry no usable timestamp of the autopilot's clock, so each
-is stamped with ``clock_us()`` when ``read()`` returns, minus ``capture_latency_s``.
+never a queue of old ones. Frames carry no timestamp of the autopilot's clock. With
+``timestamps="stream"`` each is stamped from its presentation timestamp (``CAP_PROP_POS_MSEC``
+after ``read()``: the PTS of FFmpeg streams and files, the driver's buffer time of V4L2), mapped
+onto the autopilot clock by :class:`~companion.vision.stream_clock.StreamClock`, with
+``capture_latency_s`` the stream's minimum latency; a stream without usable PTS falls back,
+with one warning, to what ``timestamps="arrival"`` does: ``clock_us()`` when ``read()``
+returns, minus ``capture_latency_s``.
 """
 
 from __future__ import annotations
@@ -11,10 +16,12 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import math
 import os
 import threading
 import time
 from collections.abc import Callable
+from typing import Literal
 from urllib.parse import urlparse
 
 import cv2
@@ -22,6 +29,7 @@ import numpy as np
 
 from companion.vision.camera import binning_of
 from companion.vision.frame import Frame, FrameSourceError, FrameTimeoutError
+from companion.vision.stream_clock import StreamClock
 
 log = logging.getLogger(__name__)
 
@@ -70,7 +78,9 @@ class VideoCaptureSource:
     profile's full sensor (each frame's binning is inferred from it). A file is replayed at
     its own frame rate when ``realtime`` (else as fast as it decodes, still newest-wins) and
     iteration ends at its end; a device or stream that stops delivering raises
-    :class:`FrameSourceError`.
+    :class:`FrameSourceError`. ``timestamps``: ``stream`` (from the PTS, see the module) or
+    ``arrival``; ``capture_latency_s`` (s) is the stream's minimum latency or, on arrival, its
+    typical one.
     """
 
     def __init__(
@@ -83,6 +93,7 @@ class VideoCaptureSource:
         realtime: bool = True,
         color: bool = False,
         open_timeout_s: float = 10.0,
+        timestamps: Literal["stream", "arrival"] = "stream",
     ) -> None:
         self.uri = uri
         self.kind, self._arg = describe_uri(uri)
@@ -93,6 +104,8 @@ class VideoCaptureSource:
         self.realtime = realtime
         self.color = color
         self.open_timeout_s = open_timeout_s
+        self.timestamps = timestamps
+        self.stream_clock: StreamClock | None = None  # a new one per open()
         self.grabbed = 0
         self.stale = 0
         self._lock = threading.Lock()
@@ -133,6 +146,8 @@ class VideoCaptureSource:
             ) from None
         self._stop.clear()
         self._ended = None
+        if self.timestamps == "stream":
+            self.stream_clock = StreamClock(self.latency_us)
         self._thread = threading.Thread(
             target=self._run, args=(cap,), name=f"capture {self.uri}", daemon=True
         )
@@ -167,6 +182,20 @@ class VideoCaptureSource:
         with contextlib.suppress(RuntimeError):
             loop.call_soon_threadsafe(event.set)
 
+    def _stamp(self, cap: cv2.VideoCapture, arrival_us: int) -> int:
+        """Capture time (us, autopilot clock) of the frame ``read()`` just returned."""
+        clock = self.stream_clock
+        # An unknown autopilot clock (0 before telemetry) would teach the estimator a bogus
+        # offset; such frames cannot be de-rotated anyway (no attitude yet).
+        if clock is None or arrival_us <= 0:
+            return arrival_us - self.latency_us
+        pts_ms = cap.get(cv2.CAP_PROP_POS_MSEC)
+        pts_us = round(pts_ms * 1000) if math.isfinite(pts_ms) else None
+        stamp = clock.stamp(pts_us, arrival_us)
+        if stamp.note is not None:
+            log.warning("%s: %s", self.name, stamp.note)
+        return stamp.capture_us
+
     def _run(self, cap: cv2.VideoCapture) -> None:
         fps = cap.get(cv2.CAP_PROP_FPS)
         period = 1.0 / fps if self.kind == "file" and self.realtime and 0 < fps < 1000 else 0.0
@@ -174,13 +203,14 @@ class VideoCaptureSource:
         try:
             while not self._stop.is_set():
                 ok, image = cap.read()
-                stamp = self.clock_us() - self.latency_us
+                arrival = self.clock_us()
                 if not ok or image is None:
                     self._ended = "" if self.kind == "file" else "read failed (stream ended?)"
                     break
                 if not self.color and image.ndim == 3:
                     image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
                 self.grabbed += 1
+                stamp = self._stamp(cap, arrival)
                 frame = Frame(np.ascontiguousarray(image), self.grabbed, stamp, 0)
                 with self._lock:
                     if self._latest is not None:

@@ -122,8 +122,9 @@ def test_frame_drops_and_latency(tmp_path: Path):
 
 
 def test_mpegts_stream_through_videocapture(tmp_path: Path):
-    # MPEG-TS frames carry no capture time: they are stamped on arrival less the stream's
-    # latency (about 0.1 s through FFmpeg here).
+    # MPEG-TS frames carry no capture time of the autopilot's clock: they are stamped from
+    # their PTS, mapped onto it by the fastest arrival, less the stream's minimum latency:
+    # 3 frame periods through FFmpeg here, 0.30 s at 10 Hz (scripts/bench_stream_clock.py).
     profile = derived_profile(
         tmp_path,
         {
@@ -131,7 +132,8 @@ def test_mpegts_stream_through_videocapture(tmp_path: Path):
                 "kind": "video",
                 "uri": "udp://127.0.0.1:5700",
                 "timeout_s": 5.0,
-                "capture_latency_s": 0.1,
+                "capture_latency_s": 0.30,
+                "timestamps": "stream",
             },
         },
     )
@@ -142,21 +144,16 @@ def test_mpegts_stream_through_videocapture(tmp_path: Path):
         timeout_s=150,
         sitl_args=("--set", "camera.mpegts_url=udp://127.0.0.1:5700"),
     )
-    # The hardware video path: frames through FFmpeg and cv2.VideoCapture, stamped on arrival
-    # less a fixed latency, feeding the servo. The stream's true latency varies by tens of ms
-    # (FFmpeg's buffering), so the attitude the virtual camera de-rotates with is sometimes
-    # from the wrong instant and s is off by up to 0.2 during hard tilts: the flight usually
-    # converges, not always in view (issue 5's note). What must hold: frames flow and are used,
-    # the soft real-image rows never make the NMPC infeasible (no fallback), the servo runs,
-    # the flight ends cleanly and nothing hangs.
+    # The hardware video path: frames through FFmpeg and cv2.VideoCapture feeding the servo,
+    # de-rotated with the attitude of their capture instant. It flies like the JPEG path.
     assert not res.hung, res.notes
     assert res.companion_exit == 0
     c = res.companion
     assert c["frames"] >= 50 and c["frames_valid"] >= 0.8 * c["frames"], c
     assert c["fallbacks"] == 0, c
-    seq = [tr["to"] for tr in c["transitions"]]
-    assert "servoing" in seq and seq[-1] == "done", seq
-    assert c["solves"] >= 20
+    log = (tmp_path / "companion.out").read_text()
+    assert "no usable PTS" not in log and "re-learning" not in log  # stamped from the PTS
+    assert_converged_safely(res)
 
 
 def test_gcs_starts_a_waiting_companion_and_sees_its_status(tmp_path: Path):

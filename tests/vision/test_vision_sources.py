@@ -229,6 +229,40 @@ def test_video_file_replay(tmp_path):
     assert src.grabbed == 12 and len(frames) + src.stale == 12
 
 
+@pytest.mark.parametrize("timestamps", ["stream", "arrival"])
+def test_video_frames_are_stamped_from_their_pts(tmp_path, timestamps):
+    # Frame k of a 25 fps file, "exposed" at t0 + 40k ms, reaches read() 30..90 ms later, in
+    # order; the first and every 7th take the fastest path (the 30 ms floor) unless held up.
+    # From the file's PTS the stamps keep the exposure times; on arrival they carry the jitter.
+    path = tmp_path / "flight.avi"
+    count, floor_us = 40, 30_000
+    _write_video(path, count)
+    rng = np.random.default_rng(3)
+    exposed = 7_000_000 + 40_000 * np.arange(count)
+    late = np.where(np.arange(count) % 7 == 0, 0, rng.integers(1_000, 60_000, count))
+    arrival = np.maximum.accumulate(exposed + floor_us + late)  # in order, as streams deliver
+    late = arrival - exposed - floor_us
+    arrivals = iter([*arrival.tolist(), 10**9, 10**9])
+
+    async def run():
+        src = VideoCaptureSource(
+            str(path), lambda: next(arrivals), SENSOR, timeout_s=2.0,
+            capture_latency_s=floor_us / 1e6, realtime=False, timestamps=timestamps,
+        )  # fmt: skip
+        async with src:
+            return [f async for f in src], src
+
+    frames, src = asyncio.run(run())
+    assert len(frames) >= 2 and src.grabbed == count
+    err = np.array([f.capture_time_us - exposed[f.number - 1] for f in frames])
+    if timestamps == "stream":
+        assert src.stream_clock is not None and not src.stream_clock.gave_up
+        assert np.all(err == 0)
+    else:
+        assert src.stream_clock is None and np.ptp(err) > 10_000
+        assert np.array_equal(err, late[[f.number - 1 for f in frames]])
+
+
 def test_video_file_in_real_time_paces_frames(tmp_path):
     path = tmp_path / "flight.avi"
     _write_video(path, 6, fps=20.0)
@@ -289,6 +323,17 @@ def test_profile_builds_the_named_source():
         lambda: 0,
     )
     assert isinstance(video, VideoCaptureSource) and video.kind == "stream"
+
+
+def test_profile_names_the_timestamps_key_it_refuses():
+    from companion.schema import ProfileError, build
+    from companion.vision.config import SourceConfig
+
+    src = build(SourceConfig, {"kind": "video", "uri": "0"}, "vision.source")
+    assert src.timestamps == "stream"
+    with pytest.raises(ProfileError) as err:
+        build(SourceConfig, {"kind": "video", "uri": "0", "timestamps": "pts"}, "vision.source")
+    assert err.value.key == "vision.source.timestamps" and "'arrival'" in err.value.reason
 
 
 def _free_udp_port() -> int:
