@@ -602,7 +602,10 @@ class Companion:
             summary["servo_cpu_share"] = round(sc / sw, 4) if sw > 0 else None
         print(json.dumps(summary), flush=True)
         if self.log_dir is not None:
-            (self.log_dir / "companion_summary.json").write_text(json.dumps(summary, indent=1))
+            # The file also keeps every frame's latency (benchmarks pool them over flights).
+            samples = [round(v, 3) for v in self.stats.latency_ms]
+            full = summary | {"latency_ms_samples": samples}
+            (self.log_dir / "companion_summary.json").write_text(json.dumps(full, indent=1))
 
 
 async def run_companion(profile: Profile, instance: int, log_dir: Path | None) -> int:
