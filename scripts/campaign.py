@@ -559,6 +559,18 @@ def judge_flight(res: Any, draw: FlightDraw, record: dict[str, Any], lim: DrawLi
         companion_runs=len(run_dirs),
     )
     goal_ok = (converged and pose_err < POSE_TOL_M) if not took_over else True
+    # A fault left the vehicle uncommanded (its last setpoint, then the autopilot's hold) until
+    # the target was out of the camera's view, and the companion never saw it again: its
+    # target-lost failsafe (hold, hand back after t_abort) is what the daemon issue specifies,
+    # and converging was out of its reach (it does not search). Counted apart from converged.
+    out["lost_to_fault"] = bool(
+        faults
+        and not converged
+        and all(f["handled"] for f in faults)
+        and truth["failsafe"][last]
+        and np.any(truth["failsafe"] & mask & (truth["points_in_image"] < 1))
+        and "aborting" in runs[-1]
+    )
     out["outcome"] = (
         "hung"
         if res.hung
@@ -568,11 +580,13 @@ def judge_flight(res: Any, draw: FlightDraw, record: dict[str, Any], lim: DrawLi
         if not all(f["handled"] for f in faults)
         else "handled"
         if took_over
+        else "lost_to_fault"
+        if out["lost_to_fault"]
         else "converged"
         if goal_ok
         else "not_converged"
     )
-    out["passed"] = out["outcome"] in ("converged", "handled")
+    out["passed"] = out["outcome"] in ("converged", "handled", "lost_to_fault")
     return out
 
 
@@ -681,6 +695,8 @@ def summarise(results: list[dict[str, Any]], wall_s: float, jobs: int) -> dict[s
         "flights": len(results),
         "within_w_bar": len(within),
         "passed": sum(r["passed"] for r in within),
+        "converged": sum(r["outcome"] == "converged" for r in within),
+        "lost_to_fault": sum(r["outcome"] == "lost_to_fault" for r in within),
         "violations": sum(bool(r.get("violation")) for r in within),
         "hangs": sum(bool(r.get("hung")) for r in results),
         "errors": sum(r["outcome"] == "error" for r in results),
@@ -722,6 +738,7 @@ def write_plots(results: list[dict[str, Any]], out: Path) -> list[str]:
     colours = {
         "converged": "tab:green",
         "handled": "tab:blue",
+        "lost_to_fault": "tab:cyan",
         "not_converged": "tab:orange",
         "fault_unhandled": "tab:purple",
         "violation": "tab:red",
@@ -788,6 +805,9 @@ def report_markdown(summary: dict[str, Any], results: list[dict[str, Any]], cmd:
         f"| flights | {s['flights']} ({s['within_w_bar']} within w_bar, "
         f"{s['above_w_bar']} above) |",
         f"| passed within w_bar | {s['passed']} / {s['within_w_bar']} |",
+        f"| of which converged | {s['converged']} |",
+        f"| of which lost to a fault (target out of view while uncommanded, target-lost "
+        f"failsafe handed back) | {s['lost_to_fault']} |",
         f"| bound violations within w_bar | {s['violations']} |",
         f"| hangs | {s['hangs']} |",
         f"| errors | {s['errors']} |",

@@ -1,0 +1,87 @@
+"""The campaign's judge on synthetic logs: a fault that leaves the target out of view while
+the vehicle is uncommanded ends as ``lost_to_fault`` (the specified target-lost failsafe),
+and the same flight without the fault as ``not_converged``."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+from pathlib import Path
+
+import pytest
+from campaign import (
+    HOLD_MODE,
+    OFFBOARD_MODE,
+    PROFILE,
+    Fault,
+    draw_flight,
+    judge_flight,
+    limits_from_profile,
+)
+from flightlib import FlightResult
+
+from sitl.cli import load_config
+
+TRUTH_COLUMNS = [
+    "t",
+    "x",
+    "y",
+    "z",
+    "vx",
+    "vy",
+    "vz",
+    "yaw",
+    "custom_mode",
+    "points_in_image",
+    "min_edge_px",
+]
+
+
+def _write(path: Path, header: list[str], rows: list[list[object]]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(header)
+        w.writerows(rows)
+
+
+def _flight(tmp_path: Path, *, target_leaves: bool) -> Path:
+    """Servo 1-2 s, the companion is killed at 2 s, the autopilot holds from 3 s, a restart
+    servoes from 5 s; with ``target_leaves`` the target is out of view from 2.5 s on and the
+    restarted companion loses it and hands back."""
+    out = tmp_path / ("leaves" if target_leaves else "stays")
+    truth = []
+    for i in range(0, 130):
+        t = i * 0.1
+        mode = OFFBOARD_MODE if 1.0 <= t < 3.0 or 5.0 <= t < 11.0 else HOLD_MODE
+        seen = 0 if target_leaves and t >= 2.5 else 1
+        truth.append([round(t, 2), 0.0, 0.0, -2.0, 0.0, 0.0, 0.0, 0.0, mode, seen, 50.0 * seen])
+    _write(out / "truth.csv", TRUTH_COLUMNS, truth)
+    cols = ["t", "state", "u1", "u2", "u3", "u4", "solve_ms"]
+    _write(out / "flight.csv", cols, [[t / 10, "servoing", 0, 0, 0, 0, 1.0] for t in range(10, 20)])
+    later = ["servoing"] * 10 + (["target_lost"] * 50 + ["aborting"] if target_leaves else [])
+    rows = [[5.0 + 0.1 * k, st, 0, 0, 0, 0, 1.0] for k, st in enumerate(later)]
+    _write(out / "run2" / "flight.csv", cols, rows)
+    return out
+
+
+@pytest.mark.parametrize("leaves", [True, False])
+def test_a_target_lost_while_uncommanded_is_lost_to_fault(tmp_path: Path, leaves: bool) -> None:
+    lim = limits_from_profile(PROFILE)
+    draw = draw_flight(1, 0, lim, load_config(PROFILE, []).camera)
+    draw = dataclasses.replace(
+        draw, above_w_bar=False, faults=(Fault("companion_killed", 1.0, 2.0),)
+    )
+    out = _flight(tmp_path, target_leaves=leaves)
+    done = 11.1 if leaves else 6.0
+    summary = {"transitions": [{"t": 5.0, "to": "servoing"}, {"t": done, "to": "done"}]}
+    res = FlightResult(out, 0, False, summary, None, None, [])
+    record = {"injected": [{"kind": "companion_killed", "run": 1}]}
+    result = judge_flight(res, draw, record, lim)
+    assert result["faults"] == [{"kind": "companion_killed", "handled": True}]
+    assert not result["converged"]
+    if leaves:
+        assert result["outcome"] == "lost_to_fault" and result["passed"]
+    else:
+        # The target stayed in view: not converging is the companion's failure.
+        assert result["outcome"] == "not_converged" and not result["passed"]
