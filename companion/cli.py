@@ -16,12 +16,16 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "plot": ("companion.plot_cli", "paper-style figures (PNG) of a flight log"),
     "check": ("companion.check", "bench test of a rig: link, camera, detection; then exit"),
     "teach": ("companion.teach", "measure a* and s* at the pose the vehicle is held at"),
+    "calibrate-lag": (
+        "companion.calibrate_lag",
+        "measure the attitude and thrust lags (servo.*_lag_s) in flight",
+    ),
 }
 
 
 def _usage() -> str:
     lines = ["usage: companion <command> [options]", "", "commands:"]
-    lines += [f"  {name:<10} {help_}" for name, (_, help_) in SUBCOMMANDS.items()]
+    lines += [f"  {name:<14} {help_}" for name, (_, help_) in SUBCOMMANDS.items()]
     lines.append("\n`companion <command> --help` describes each command's options.")
     return "\n".join(lines)
 

@@ -23,3 +23,10 @@ def yaw_of(q: tuple[float, float, float, float]) -> float:
     """Yaw (rad, NED) of a body FRD -> NED quaternion (w, x, y, z), ZYX convention."""
     w, x, y, z = q
     return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def roll_pitch_of(q: tuple[float, float, float, float]) -> tuple[float, float]:
+    """(roll, pitch) (rad) of a body FRD -> NED quaternion (w, x, y, z), ZYX convention."""
+    w, x, y, z = q
+    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    return roll, math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
