@@ -14,6 +14,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import itertools
 import json
 import logging
 import math
@@ -42,6 +43,7 @@ from companion.servo import (
     brake_input,
     bridge_features,
     displacement_ned,
+    horizontal_jerk_v,
     measured_accel_v,
     predict_settled,
     setpoint_for,
@@ -57,6 +59,7 @@ from companion.workers import DaemonExecutor
 log = logging.getLogger("companion")
 SERVO_STATES = (State.SERVOING, State.CONVERGED)
 POLL_S = 0.002  # wall-clock poll of the autopilot clock between ticks
+JERK_SAMPLES = 16  # attitude samples searched for the jerk baseline (>= 20 ms at 100 Hz)
 
 
 def _offset_port(uri: str, n: int) -> str:
@@ -387,8 +390,14 @@ class Companion:
             a_now = measured_accel_v(st.attitude.q, yaw, thrust_per_mass(self._last_u))
             a_now[2] = self._vertical.at(now_us)
             tau = np.array([sv.attitude_lag_s, sv.attitude_lag_s, sv.thrust_lag_s])
+            tau2 = np.array([sv.attitude_lag_t2_s2, sv.attitude_lag_t2_s2, 0.0])
+            recent = itertools.islice(reversed(st.attitude_samples), JERK_SAMPLES)
+            history = [(a.time_us, a.q) for a in recent][::-1]
+            jerk = horizontal_jerk_v(history, yaw, thrust_per_mass(self._last_u))
             v_age_s = (now_us - (st.velocity_time_us or now_us)) / 1e6
-            x = predict_settled(x, self._last_u, a_now, tau, sv.actuation_delay_s, z, v_age_s)
+            x = predict_settled(
+                x, self._last_u, a_now, tau, sv.actuation_delay_s, z, v_age_s, jerk, tau2
+            )
         result, late = await self._solve(x, now_us)
         if result is not None:
             st_ = self.stats

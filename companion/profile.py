@@ -33,10 +33,15 @@ class ServoConfig:
     the inner loops' lags are settled, ``actuation_delay_s`` ahead
     (:func:`companion.servo.predict_settled`): the NMPC plans from where the vehicle will be
     when its new command acts, counting the velocity still stored in the tilt and the thrust.
-    ``attitude_lag_s``: time constant of the horizontal acceleration (the attitude loop's
-    mean delay); ``thrust_lag_s``: of the vertical one (the motors, and in velocity output the
+    The horizontal acceleration follows h as ``1 / (1 + T1 s + T2 s^2)`` with T1 =
+    ``attitude_lag_s`` (s: the tilt step response's mean delay, the area between step and
+    response) and T2 = ``attitude_lag_t2_s2`` (s^2: T1^2 minus the response's second moment,
+    the integral of t (1 - y(t)); 0 = a first-order lag): the attitude loop is of second
+    order, and a first-order model with the same mean delay misplaces the velocity a
+    changing tilt is still to deliver by up to T2 times the tilt's jerk.
+    ``thrust_lag_s``: the vertical one's time constant (the motors, and in velocity output the
     autopilot's vertical velocity loop); ``actuation_delay_s``: the pure delay before a new
-    command acts (solve and transport).
+    command acts (solve and transport), not counted in the lags.
     ``late_fraction``: a solve that takes longer than this fraction of delta (autopilot time)
     is late; the previous plan's next input is used.
     ``status_rate_hz``: NAMED_VALUE_FLOAT / log rate to the GCS.
@@ -45,6 +50,7 @@ class ServoConfig:
     predict_latency: bool = True
     actuation_delay_s: float = field(default=0.0, metadata=non_negative())
     attitude_lag_s: float = field(default=0.06, metadata=non_negative())
+    attitude_lag_t2_s2: float = field(default=0.0, metadata=non_negative())
     thrust_lag_s: float = field(default=0.0, metadata=non_negative())
     late_fraction: float = field(default=0.5, metadata=non_negative())
     status_rate_hz: float = field(default=2.0, metadata=non_negative())

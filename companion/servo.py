@@ -69,6 +69,35 @@ def measured_accel_v(
     return np.array([0.0, 0.0, G]) - (rz(yaw).T @ bz) * thrust_per_mass
 
 
+JERK_BASELINE_US = 20_000
+
+
+def horizontal_jerk_v(
+    samples: Sequence[tuple[int, tuple[float, float, float, float]]],
+    yaw: float,
+    thrust_per_mass: float,
+    baseline_us: int = JERK_BASELINE_US,
+) -> np.ndarray:
+    """a' (m/s^3, V; vertical 0) of the horizontal acceleration the attitude produces: the
+    change of :func:`measured_accel_v` from the attitude ``baseline_us`` before the newest
+    sample to the newest, at the collective and yaw of now. ``samples`` (time us, q) oldest
+    first. 20 ms: 0.002 rad of attitude noise then makes 1.4 m/s^3 of jerk noise (a few mm/s
+    in W), and the estimate lags by 10 ms. Zero when the history is shorter than that."""
+    if len(samples) < 2:
+        return np.zeros(3)
+    t_new, q_new = samples[-1]
+    old = next((sample for sample in reversed(samples) if t_new - sample[0] >= baseline_us), None)
+    if old is None:
+        return np.zeros(3)
+    t_old, q_old = old
+    da = measured_accel_v(q_new, yaw, thrust_per_mass) - measured_accel_v(
+        q_old, yaw, thrust_per_mass
+    )
+    jerk = da / ((t_new - t_old) / 1e6)
+    jerk[2] = 0.0  # the vertical acceleration is modelled from the commands (VerticalLag)
+    return jerk
+
+
 class VerticalLag:
     """Internal model of the vertical acceleration the vehicle delivers (m/s^2, V z): the
     commanded h3 through a first-order lag of ``tau_s`` (motors, and in velocity output the
@@ -106,6 +135,8 @@ def predict_settled(
     dt_s: float,
     z_star: float,
     velocity_age_s: float = 0.0,
+    jerk_now: np.ndarray | None = None,
+    tau2_s2: np.ndarray | None = None,
 ) -> np.ndarray:
     """The NMPC's initial state: x in the inner loops' *settled* coordinates, ``dt_s``
     seconds ahead under the last input ``u``.
@@ -121,6 +152,11 @@ def predict_settled(
     tau s' (s' from the model at ``a_now``). ``velocity_age_s``: how old the measured velocity
     is (the telemetry's own timestamp); it is brought up to now with the same acceleration.
     ``dt_s``: the pure delay before a new command acts (solve and transport).
+
+    A second-order loop, a = h / (1 + T1 s + T2 s^2) per axis with T1 = ``tau_s`` and T2 =
+    ``tau2_s2`` (s^2, per V axis), settles in W = v + T1 a + T2 a' (W' = h again) and
+    P = p + T1 v + T2 a: ``jerk_now`` (m/s^3, V) is a' now, from the attitude's change
+    (:func:`horizontal_jerk_v`). Without them (or T2 = 0) the lag is of first order.
     """
     u = np.asarray(u, dtype=float)
     tau = np.asarray(tau_s, dtype=float)
@@ -129,6 +165,11 @@ def predict_settled(
     rate = f_numpy(lead, u_now, z_star)
     lead[:3] += tau * rate[:3]
     lead[4:] += (tau + max(velocity_age_s, 0.0)) * rate[4:]
+    if jerk_now is not None and tau2_s2 is not None:
+        tau2 = np.asarray(tau2_s2, dtype=float)
+        # s'' = -v'/z* for s1..s3 (the yaw-rate terms' derivatives are second order small).
+        lead[:3] -= tau2 * rate[4:] / z_star
+        lead[4:] += tau2 * np.asarray(jerk_now, dtype=float)
     return step_numpy(lead, u, z_star, dt_s, 2) if dt_s > 0.0 else lead
 
 

@@ -122,8 +122,11 @@ supervisor:
 
 servo:
   predict_latency: true
-  actuation_delay_s: 0.01       # CALIBRATE: pure delay before a command acts (solve, link)
-  attitude_lag_s: 0.10          # CALIBRATE: mean delay of a tilt step (commanded -> ATTITUDE)
-  thrust_lag_s: 0.05            # CALIBRATE: time constant of the vertical acceleration
+  # The next three: measure them in flight with `companion calibrate-lag --profile THIS`
+  # (README, "Operator tools and hardware profiles"), which prints the lines to paste here.
+  actuation_delay_s: 0.01       # pure delay before a command acts (link; add the solve time)
+  attitude_lag_s: 0.10          # tilt step's mean delay (commanded -> ATTITUDE) minus that delay
+  attitude_lag_t2_s2: 0.0       # its T2 (second order; 0 = first-order lag)
+  thrust_lag_s: 0.05            # vertical acceleration's mean delay minus that delay
   late_fraction: 0.5
   status_rate_hz: 2.0

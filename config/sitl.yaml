@@ -163,7 +163,12 @@ supervisor:                       # times are seconds of the autopilot's clock
 servo:
   predict_latency: true           # bring s from capture time to now (velocity estimate, yaw)
   actuation_delay_s: 0.01         # ... and the state over the delay before a command acts,
-  attitude_lag_s: 0.10            # in coordinates where the tilt's lag (mean delay of the
-  thrust_lag_s: 0.05              # attitude loop's step response) and the thrust's are settled
+  # in coordinates where the inner loops' lags are settled (companion/profile.py ServoConfig).
+  # `companion calibrate-lag` on the SITL: tilt mean delay T1 0.103-0.107 s and T2 0.0049-
+  # 0.0053 s^2 (a second-order loop), thrust mean delay 0.016-0.022 s, no pure delay resolved.
+  # With 0.01 s of it here (link, solve): T1' = 0.107 - 0.01, T2' = T2 - d T1' - d^2/2.
+  attitude_lag_s: 0.097
+  attitude_lag_t2_s2: 0.0039
+  thrust_lag_s: 0.01
   late_fraction: 0.5              # a solve slower than this fraction of delta is late
   status_rate_hz: 2.0

@@ -14,6 +14,8 @@ from companion.servo import (
     brake_input,
     bridge_features,
     displacement_ned,
+    horizontal_jerk_v,
+    measured_accel_v,
     predict_settled,
 )
 
@@ -61,6 +63,61 @@ def test_the_settled_state_follows_the_nmpcs_model_exactly():
     for c in commands:
         naive = predict_settled(naive, np.append(c, 0.0), c, 0 * TAU, 0.1, Z_STAR)
     assert np.max(np.abs(naive[4:] - v)) > 0.02
+
+
+T1, T2 = 0.097, 0.0039  # the SITL's tilt response, moment-matched (config/sitl.yaml)
+
+
+def second_order_flight(
+    p: np.ndarray, v: np.ndarray, a: np.ndarray, j: np.ndarray, commands: list, dt: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The true vehicle: each command held ``dt``; T2 a'' + T1 a' + a = h per axis."""
+    n = 4000
+    h = dt / n
+    for c in commands:
+        for _ in range(n):
+            jd = (c - a - T1 * j) / T2
+            j = j + jd * h
+            a = a + j * h
+            v = v + a * h
+            p = p + v * h
+    return p, v, a, j
+
+
+def test_a_second_order_loop_settles_with_the_jerk_term():
+    rng = np.random.default_rng(4)
+    p0 = np.array([-1.0, -0.6, -3.0])
+    v0 = rng.uniform(-0.4, 0.4, 3)
+    a0 = rng.uniform(-1.5, 1.5, 3)
+    j0 = rng.uniform(-15.0, 15.0, 3)  # a tilt on its way: what a first-order model ignores
+    commands = [rng.uniform(-1.5, 1.5, 3) for _ in range(4)]
+    tau, tau2 = np.full(3, T1), np.full(3, T2)
+    x = predict_settled(nmpc_state(p0, v0), np.append(commands[0], 0.0), a0, tau, 0.1,
+                        Z_STAR, jerk_now=j0, tau2_s2=tau2)  # fmt: skip
+    for c in commands[1:]:
+        x = predict_settled(x, np.append(c, 0.0), c, 0 * tau, 0.1, Z_STAR)
+    p, v, a, j = second_order_flight(p0, v0, a0, j0, commands, 0.1)
+    settled = nmpc_state(p + T1 * v + T2 * a, v + T1 * a + T2 * j)
+    np.testing.assert_allclose(x, settled, atol=2e-4)
+    # The first-order coordinates with the same mean delay miss by T2 a' (here > 0.01 m/s).
+    first = predict_settled(nmpc_state(p0, v0), np.append(commands[0], 0.0), a0, tau, 0.1, Z_STAR)
+    for c in commands[1:]:
+        first = predict_settled(first, np.append(c, 0.0), c, 0 * tau, 0.1, Z_STAR)
+    assert np.max(np.abs(first[4:6] - settled[4:6])) > 0.01
+
+
+def test_the_jerk_is_the_change_of_the_tilts_acceleration():
+    g_over = 9.8
+    samples = []
+    for k in range(6):  # roll growing at 0.5 rad/s, sampled at 100 Hz
+        roll = 0.05 + 0.5 * 0.01 * k
+        samples.append((10_000 * k, (math.cos(roll / 2), math.sin(roll / 2), 0.0, 0.0)))
+    jerk = horizontal_jerk_v(samples, 0.0, g_over)
+    first = measured_accel_v(samples[3][1], 0.0, g_over)
+    last = measured_accel_v(samples[5][1], 0.0, g_over)
+    np.testing.assert_allclose(jerk, [0.0, (last[1] - first[1]) / 0.02, 0.0])
+    assert jerk[1] == pytest.approx(g_over * 0.5, rel=0.02)  # about g times the roll rate
+    assert np.all(horizontal_jerk_v(samples[:2], 0.0, g_over) == 0.0)  # under 20 ms of history
 
 
 def test_a_bound_kept_by_the_settled_velocity_holds_for_the_true_one():
