@@ -30,12 +30,12 @@ import asyncio
 import csv
 import dataclasses
 import json
-import logging
 import math
 import sys
 from pathlib import Path
 from typing import Any
 
+from companion.cli import parse_tool_args
 from companion.lag_plan import MAX_TILT_DEG
 from companion.schema import ProfileError
 
@@ -234,15 +234,9 @@ def _rounded(v: Any) -> Any:
 
 def main(argv: list[str]) -> int:
     """Run ``companion calibrate-lag``; returns the exit status."""
-    try:
-        args = _parser().parse_args(argv)
-    except SystemExit as exc:
-        return int(exc.code or 0)
-    logging.basicConfig(
-        level=logging.DEBUG if args.verbose else logging.WARNING,
-        format="%(asctime)s companion %(levelname)s %(message)s",
-        stream=sys.stderr,
-    )
+    args = parse_tool_args(_parser(), argv)
+    if isinstance(args, int):
+        return args
     bad = _bad_args(args)
     if bad is not None:
         print(f"companion calibrate-lag: {bad}", file=sys.stderr)

@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
-import logging
 import math
 import sys
 from pathlib import Path
@@ -26,6 +25,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from companion.cli import parse_tool_args
 from companion.schema import ProfileError
 
 REQUIRED_STREAMS = ("HEARTBEAT", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED")
@@ -204,15 +204,9 @@ def format_report(report: dict[str, Any]) -> str:
 
 def main(argv: list[str]) -> int:
     """Run ``companion check``; returns the exit status."""
-    try:
-        args = _parser().parse_args(argv)
-    except SystemExit as exc:
-        return int(exc.code or 0)
-    logging.basicConfig(
-        level=logging.DEBUG if args.verbose else logging.WARNING,
-        format="%(asctime)s companion %(levelname)s %(message)s",
-        stream=sys.stderr,
-    )
+    args = parse_tool_args(_parser(), argv)
+    if isinstance(args, int):
+        return args
     if not 0 <= args.instance <= 200 or args.duration <= 0 or args.timeout <= 0:
         print(
             "companion check: --instance in 0..200, --duration and --timeout > 0", file=sys.stderr

@@ -6,7 +6,9 @@ only dispatches, so ``companion --help`` stays cheap (no CasADi or OpenCV import
 
 from __future__ import annotations
 
+import argparse
 import importlib
+import logging
 import sys
 
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
@@ -21,6 +23,21 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         "measure the attitude and thrust lags (servo.*_lag_s) in flight",
     ),
 }
+
+
+def parse_tool_args(parser: argparse.ArgumentParser, argv: list[str]) -> argparse.Namespace | int:
+    """A tool's options, with its log on stderr (``--verbose``: DEBUG, else WARNING); an int
+    instead is the exit status to return at once (``--help``: 0, a bad option: 2)."""
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:
+        return int(exc.code or 0)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.WARNING,
+        format="%(asctime)s companion %(levelname)s %(message)s",
+        stream=sys.stderr,
+    )
+    return args
 
 
 def _usage() -> str:

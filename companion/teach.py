@@ -24,7 +24,6 @@ import asyncio
 import dataclasses
 import datetime
 import json
-import logging
 import math
 import sys
 from pathlib import Path
@@ -33,6 +32,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from companion.cli import parse_tool_args
 from companion.schema import ProfileError
 
 
@@ -227,15 +227,9 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str]) -> int:
     """Run ``companion teach``; returns the exit status."""
-    try:
-        args = _parser().parse_args(argv)
-    except SystemExit as exc:
-        return int(exc.code or 0)
-    logging.basicConfig(
-        level=logging.DEBUG if args.verbose else logging.WARNING,
-        format="%(asctime)s companion %(levelname)s %(message)s",
-        stream=sys.stderr,
-    )
+    args = parse_tool_args(_parser(), argv)
+    if isinstance(args, int):
+        return args
     if not 0 <= args.instance <= 200 or args.frames < 1 or args.timeout <= 0:
         print(
             "companion teach: --instance in 0..200, --frames >= 1, --timeout > 0", file=sys.stderr
