@@ -47,7 +47,6 @@ from companion.servo import (
     measured_accel_v,
     predict_settled,
     setpoint_for,
-    smoothed_velocity,
     state_vector,
 )
 from companion.supervisor.machine import Action, Observation, State, Supervisor
@@ -381,17 +380,9 @@ class Companion:
             self.link.set_setpoint(self._hold_setpoint())
             return
         yaw = yaw_of(st.attitude.q)
-        cfg = self.profile
-        v_ned, v_time_us = st.velocity_ned, st.velocity_time_us
-        window_us = round(cfg.servo.velocity_window_s * 1e6)
-        smooth = smoothed_velocity(st.velocity_samples, window_us) if window_us > 0 else None
-        if smooth is not None:
-            v_ned, v_time_us = (
-                (float(smooth[0][0]), float(smooth[0][1]), float(smooth[0][2])),
-                smooth[1],
-            )
-        x_measured = state_vector(feat.s, v_ned, yaw)
+        x_measured = state_vector(feat.s, st.velocity_ned, yaw)
         x = x_measured.copy()
+        cfg = self.profile
         if cfg.servo.predict_latency:
             z = cfg.desired.height_m
             x[:4] = self._bridged_features(feat, yaw, now_us)
@@ -403,7 +394,7 @@ class Companion:
             recent = itertools.islice(reversed(st.attitude_samples), JERK_SAMPLES)
             history = [(a.time_us, a.q) for a in recent][::-1]
             jerk = horizontal_jerk_v(history, yaw, thrust_per_mass(self._last_u))
-            v_age_s = (now_us - (v_time_us or now_us)) / 1e6
+            v_age_s = (now_us - (st.velocity_time_us or now_us)) / 1e6
             x = predict_settled(
                 x, self._last_u, a_now, tau, sv.actuation_delay_s, z, v_age_s, jerk, tau2
             )

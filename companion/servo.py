@@ -69,27 +69,6 @@ def measured_accel_v(
     return np.array([0.0, 0.0, G]) - (rz(yaw).T @ bz) * thrust_per_mass
 
 
-def smoothed_velocity(
-    samples: Sequence[tuple[int, tuple[float, float, float]]], window_us: int
-) -> tuple[np.ndarray, int] | None:
-    """The mean of the velocity samples (m/s, NED) from ``window_us`` before the newest up to
-    it, and the mean of their times (us, autopilot clock); None without samples.
-
-    The estimate's white noise shrinks by the square root of their number (3 at 50 Hz in
-    50 ms); the mean is that of a time half the window back, which the caller makes up with
-    the acceleration like any telemetry age. ``window_us`` 0: the newest sample alone."""
-    if not samples:
-        return None
-    t_new = samples[-1][0]
-    times, values = [], []
-    for t, v in reversed(samples):
-        if t_new - t > window_us:
-            break
-        times.append(t)
-        values.append(v)
-    return np.mean(values, axis=0), round(sum(times) / len(times))
-
-
 JERK_BASELINE_US = 20_000
 
 

@@ -170,6 +170,5 @@ servo:
   attitude_lag_s: 0.097
   attitude_lag_t2_s2: 0.0039
   thrust_lag_s: 0.01
-  velocity_window_s: 0.05         # the SITL's velocity noise is white: mean of 3 at 50 Hz
   late_fraction: 0.5              # a solve slower than this fraction of delta is late
   status_rate_hz: 2.0

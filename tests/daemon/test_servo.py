@@ -17,7 +17,6 @@ from companion.servo import (
     horizontal_jerk_v,
     measured_accel_v,
     predict_settled,
-    smoothed_velocity,
 )
 
 Z_STAR = 1.0
@@ -200,23 +199,3 @@ def test_bridged_features_are_the_features_where_the_vehicle_went(then, move, ya
     assert math.remainder(bridged[3] - s_now[3], math.pi / 2) == pytest.approx(0.0, abs=1e-9)
     if move != (0.0, 0.0, 0.0):  # without the bridge the frame's s is off by the motion
         assert np.max(np.abs(s_then[:3] - s_now[:3])) > 0.02
-
-
-def test_the_smoothed_velocity_averages_the_last_window_at_its_mean_time():
-    rng = np.random.default_rng(8)
-    t = np.arange(0, 2_000_000, 20_000)  # 50 Hz, us
-    truth = np.column_stack([0.3 + 0.5 * t / 1e6, np.zeros_like(t), -0.1 * np.ones_like(t)])
-    noisy = truth + rng.normal(0.0, 0.02, truth.shape)
-    samples = [(int(ti), tuple(v)) for ti, v in zip(t, noisy, strict=True)]
-    v, t_mean = smoothed_velocity(samples, 60_000)
-    np.testing.assert_allclose(v, noisy[-4:].mean(axis=0))  # 60 ms back: 4 samples inclusive
-    assert t_mean == round(t[-4:].mean())
-    # Over many windows the error at the mean time is the noise over sqrt(4), not the noise.
-    errs = []
-    for k in range(10, len(t)):
-        v, tm = smoothed_velocity(samples[: k + 1], 60_000)
-        errs.append(v[0] - (0.3 + 0.5 * tm / 1e6))
-    assert 0.005 < np.std(errs) < 0.014
-    newest, t_new = smoothed_velocity(samples, 0)
-    np.testing.assert_allclose(newest, noisy[-1])
-    assert t_new == t[-1] and smoothed_velocity([], 60_000) is None
