@@ -133,7 +133,8 @@ class Companion:
         self._feature_event = asyncio.Event()
         self._last_frame_number: int | None = None
         self._last_u = np.zeros(4)
-        self._vertical = VerticalLag(profile.servo.thrust_lag_s)
+        sv = profile.servo
+        self._vertical = VerticalLag(sv.thrust_lag_s, sv.actuation_delay_s)
         self._last_result: SolveResult | None = None
         self._solving: asyncio.Future[SolveResult] | None = None
         self._last_result_us = 0

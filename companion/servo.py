@@ -99,32 +99,48 @@ def horizontal_jerk_v(
 
 
 class VerticalLag:
-    """Internal model of the vertical acceleration the vehicle delivers (m/s^2, V z): the
-    commanded h3 through a first-order lag of ``tau_s`` (motors, and in velocity output the
-    autopilot's vertical velocity loop). Nothing measures it directly (the velocity estimate
-    would have to be differentiated), so the commands it was given are replayed."""
+    """Internal model of the vertical acceleration the vehicle delivers (m/s^2, V z): each
+    commanded h3 takes over ``delay_s`` after it was commanded (the pure delay the servo also
+    predicts over: link, autopilot step) and is followed through a first-order lag of
+    ``tau_s`` (motors, and in velocity output the autopilot's vertical velocity loop).
+    Nothing measures it directly (the velocity estimate would have to be differentiated), so
+    the commands it was given are replayed. Times are autopilot us, non-decreasing."""
 
-    def __init__(self, tau_s: float) -> None:
+    def __init__(self, tau_s: float, delay_s: float = 0.0) -> None:
         self.tau_s = tau_s
-        self._value = 0.0
-        self._command = 0.0
-        self._t_us: int | None = None
+        self.delay_us = round(delay_s * 1e6)
+        self.reset()
 
     def reset(self) -> None:
         """At rest (hover): no vertical acceleration, nothing commanded."""
+        # The response from _t_us on: it starts at _value and heads for _command.
         self._value, self._command, self._t_us = 0.0, 0.0, None
+        self._pending: list[tuple[int, float]] = []  # (takes over at us, h3) not yet acting
+
+    def _follow(self, value: float, command: float, dt_us: float) -> float:
+        if self.tau_s <= 0.0:
+            return command
+        return command + (value - command) * math.exp(-max(dt_us, 0.0) / 1e6 / self.tau_s)
 
     def at(self, t_us: int) -> float:
         """The modelled acceleration at autopilot time ``t_us`` (us)."""
-        if self._t_us is None or self.tau_s <= 0.0:
-            return self._command
-        dt_s = max(t_us - self._t_us, 0) / 1e6
-        return self._command + (self._value - self._command) * math.exp(-dt_s / self.tau_s)
+        value, command, t0 = self._value, self._command, self._t_us
+        for t_on, h3 in self._pending:
+            if t_on > t_us:
+                break
+            value = value if t0 is None else self._follow(value, command, t_on - t0)
+            command, t0 = h3, t_on
+        return value if t0 is None else self._follow(value, command, t_us - t0)
 
     def command(self, t_us: int, h3: float) -> None:
-        """A new commanded h3 (m/s^2, V z) takes over at ``t_us``."""
-        self._value = self.at(t_us)
-        self._command, self._t_us = float(h3), t_us
+        """A new h3 (m/s^2, V z) commanded at ``t_us``: it acts from ``t_us + delay_s``."""
+        # Fold the commands that act by now into the state; keep the later ones pending.
+        while self._pending and self._pending[0][0] <= t_us:
+            t_on, h = self._pending.pop(0)
+            if self._t_us is not None:
+                self._value = self._follow(self._value, self._command, t_on - self._t_us)
+            self._command, self._t_us = h, t_on
+        self._pending.append((t_us + self.delay_us, float(h3)))
 
 
 def predict_settled(

@@ -159,6 +159,27 @@ def test_vertical_lag_replays_the_commands_through_a_first_order_lag():
     assert instant.at(0) == 1.5
 
 
+def test_vertical_lag_starts_each_command_after_the_pure_delay():
+    lag = VerticalLag(0.02, delay_s=0.01)
+    lag.command(0, 2.0)
+    assert lag.at(9_000) == 0.0  # not acting yet
+    assert lag.at(30_000) == pytest.approx(2.0 * (1 - math.exp(-1)))
+    lag.command(40_000, 0.5)  # braking: the 2.0 still acts until 50 ms
+    at_50 = 2.0 * (1 - math.exp(-2.0))
+    assert lag.at(45_000) == pytest.approx(2.0 * (1 - math.exp(-45 / 20 + 0.5)))
+    assert lag.at(50_000) == pytest.approx(at_50)
+    assert lag.at(70_000) == pytest.approx(0.5 + (at_50 - 0.5) * math.exp(-1))
+    # Commands closer together than the delay queue up and act in order.
+    lag.command(52_000, -1.0)  # acts from 62 ms
+    lag.command(55_000, 1.0)  # acts from 65 ms
+    at_62 = 0.5 + (at_50 - 0.5) * math.exp(-12 / 20)
+    assert lag.at(62_000) == pytest.approx(at_62)
+    at_65 = -1.0 + (at_62 + 1.0) * math.exp(-3 / 20)
+    assert lag.at(64_000) == pytest.approx(-1.0 + (at_62 + 1.0) * math.exp(-2 / 20))
+    assert lag.at(75_000) == pytest.approx(1.0 + (at_65 - 1.0) * math.exp(-10 / 20))
+    assert lag.at(1_000_000) == pytest.approx(1.0)
+
+
 def test_the_brake_input_opposes_the_velocity_within_u():
     u_max = np.array([2.0, 2.0, 2.0, 0.3])
     x = np.array([0.9, -0.1, 1.9, 0.07, 0.2, -0.1, 3.0])
