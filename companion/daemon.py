@@ -388,13 +388,14 @@ class Companion:
             z = cfg.desired.height_m
             x[:4] = self._bridged_features(feat, yaw, now_us)
             sv = cfg.servo
-            a_now = measured_accel_v(st.attitude.q, yaw, thrust_per_mass(self._last_u))
+            tpm = thrust_per_mass(self._last_u)
+            a_now = measured_accel_v(st.attitude.q, yaw, tpm)
             a_now[2] = self._vertical.at(now_us)
             tau = np.array([sv.attitude_lag_s, sv.attitude_lag_s, sv.thrust_lag_s])
             tau2 = np.array([sv.attitude_lag_t2_s2, sv.attitude_lag_t2_s2, 0.0])
             recent = itertools.islice(reversed(st.attitude_samples), JERK_SAMPLES)
             history = [(a.time_us, a.q) for a in recent][::-1]
-            jerk = horizontal_jerk_v(history, yaw, thrust_per_mass(self._last_u))
+            jerk = horizontal_jerk_v(history, yaw, tpm)
             v_age_s = (now_us - (st.velocity_time_us or now_us)) / 1e6
             x = predict_settled(
                 x, self._last_u, a_now, tau, sv.actuation_delay_s, z, v_age_s, jerk, tau2

@@ -5,8 +5,11 @@ from __future__ import annotations
 
 import math
 import socket
+import subprocess
+import sys
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 from pymavlink import mavutil
@@ -17,6 +20,21 @@ PX4_POSCTL = (3, 0)
 PX4_AUTO_LOITER = (4, 3)
 PX4_AUTO_TAKEOFF = (4, 2)
 PX4_AUTO_LAND = (4, 6)
+
+
+def mavlogdump(tlog: Path, message: str) -> str | None:
+    """pymavlink's mavlogdump.py output for the ``message`` type of ``tlog`` (None when the
+    venv has no mavlogdump.py): a second, independent reader of the .tlog."""
+    dump = Path(sys.executable).parent / "mavlogdump.py"
+    if not dump.exists():
+        return None
+    return subprocess.run(
+        [sys.executable, str(dump), "--types", message, str(tlog)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    ).stdout
 
 
 def px4_mode(custom_mode: int) -> tuple[int, int]:

@@ -157,23 +157,23 @@ class UdpTlogRelay:
     def _from_autopilot(self, data: bytes, addr: tuple[str, int]) -> None:
         if self.autopilot_url.listen:
             self._autopilot_addr = addr  # reply to whoever the autopilot sends from
-        self._log(data)
-        side = self._mavsdk
-        if self._mavsdk_addr is None or side is None or side.transport is None:
-            self.counters.drop("to MAVSDK before it was heard")
-            return
-        side.transport.sendto(data, self._mavsdk_addr)
-        self.counters.to_mavsdk += 1
+        if self._forward(data, self._mavsdk, self._mavsdk_addr, "MAVSDK"):
+            self.counters.to_mavsdk += 1
 
     def _from_mavsdk(self, data: bytes, addr: tuple[str, int]) -> None:
         self._mavsdk_addr = addr
+        if self._forward(data, self._autopilot, self._autopilot_addr, "the autopilot"):
+            self.counters.to_autopilot += 1
+
+    def _forward(self, data: bytes, side: Any, addr: tuple[str, int] | None, to: str) -> bool:
+        """Log ``data`` and send it on to ``side`` at ``addr``; False (counted) while that
+        side has not been heard from yet."""
         self._log(data)
-        side = self._autopilot
-        if self._autopilot_addr is None or side is None or side.transport is None:
-            self.counters.drop("to the autopilot before it was heard")
-            return
-        side.transport.sendto(data, self._autopilot_addr)
-        self.counters.to_autopilot += 1
+        if addr is None or side is None or side.transport is None:
+            self.counters.drop(f"to {to} before it was heard")
+            return False
+        side.transport.sendto(data, addr)
+        return True
 
     def flush(self) -> None:
         self.tlog.flush()

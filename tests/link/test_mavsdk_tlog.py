@@ -20,6 +20,7 @@ from typing import Any
 
 import pytest
 from flightlib import derived_profile
+from mavclient import mavlogdump
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 from sitl_process import PROFILE, running_sitl
@@ -224,13 +225,6 @@ def test_a_mavsdk_session_writes_a_tlog_of_both_directions(tmp_path: Path):
     assert seen[("COMMAND_LONG", system, 191)] >= 2 and seen[("COMMAND_ACK", system, 1)] >= 2
     assert stamps == sorted(stamps) and t_start <= stamps[0] and stamps[-1] <= out["t_end"] + 5
 
-    dump = Path(sys.executable).parent / "mavlogdump.py"
-    if dump.exists():
-        text = subprocess.run(
-            [sys.executable, str(dump), "--types", "HEARTBEAT", str(tlog)],
-            capture_output=True,
-            text=True,
-            timeout=60,
-            check=True,
-        ).stdout
+    text = mavlogdump(tlog, "HEARTBEAT")
+    if text is not None:
         assert text.count("HEARTBEAT") >= 3

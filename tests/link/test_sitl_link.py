@@ -12,12 +12,10 @@ import itertools
 import math
 import random
 import socket
-import subprocess
-import sys
 import time
-from pathlib import Path
 
 import pytest
+from mavclient import mavlogdump
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 from sitl_process import PROFILE, running_sitl
@@ -366,15 +364,8 @@ def test_takeoff_offboard_velocity_attitude_and_failsafe(tmp_path):
     assert kinds[(sysid, "SET_POSITION_TARGET_LOCAL_NED")] > 50  # ours: same system, comp 191
     assert kinds[(sysid, "SET_ATTITUDE_TARGET")] > 30
     assert stamps == sorted(stamps) and abs(stamps[-1] - time.time()) < 120
-    dump = Path(sys.executable).parent / "mavlogdump.py"
-    if dump.exists():
-        out = subprocess.run(
-            [sys.executable, str(dump), "--types", "COMMAND_ACK", str(tlog)],
-            capture_output=True,
-            text=True,
-            timeout=60,
-            check=True,
-        ).stdout
+    out = mavlogdump(tlog, "COMMAND_ACK")
+    if out is not None:
         assert sum(line.count("COMMAND_ACK") for line in out.splitlines()) >= 4
 
 
