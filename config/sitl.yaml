@@ -114,6 +114,8 @@ control:
     margin_px: 60                 # full-resolution px (15 px of the 648x486 stream)
     soft: true                    # a slack per step, exact L1 penalty: never infeasible
     slack_weight: 5000            # cost per px, ~90x the hard rows' largest multiplier
+    level_margin_px: 150          # level-room rows: in view at level attitude, 150 px to spare
+    level_slack_weight: 500       # (about 4 deg of tilt at f = 2000 px); a preference, own slack
   design:
     kappa_fraction: 0.1
     lipschitz_samples: 20000

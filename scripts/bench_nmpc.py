@@ -264,8 +264,13 @@ def main(argv: list[str]) -> int:
     vis_others = [
         build(f"PROFILE sqpmethod/{profile_solver.qpsol} soft", vis_base, design4),
         build(
+            f"sqpmethod/{profile_solver.qpsol} soft, no level rows",
+            with_visibility(vis_base, level_margin_px=0.0),
+            design4,
+        ),
+        build(
             f"sqpmethod/{profile_solver.qpsol} hard rows",
-            with_visibility(vis_base, soft=False),
+            with_visibility(vis_base, soft=False, level_margin_px=0.0),
             design4,
         ),
         build(

@@ -152,6 +152,13 @@ class VisibilityConfig:
     the largest multiplier of the hard rows measured from the paper's start (56 per px): far
     from the desired pose the terminal penalty's gradient raises the multipliers, and at 500 a
     start 180 px beyond the window settled into a circling equilibrium that 5000 left.
+
+    ``level_margin_px`` > 0 (needs ``soft``) adds the *level-room* rows: every predicted state
+    keeps the target inside the image seen at level attitude with this wider margin, each
+    step relaxed by its own slack at ``level_slack_weight`` per px. Braking tilts the camera
+    and pushes the target outward; low starts near the edge descended into states from which
+    no braking kept it in view, beyond the 0.4 s horizon's sight. The rows are a preference
+    (a tenth of the visibility slack's weight), never a relaxation of the real rows.
     """
 
     enabled: bool = False
@@ -159,6 +166,15 @@ class VisibilityConfig:
     camera: VisibilityCamera | None = None
     soft: bool = True
     slack_weight: float = field(default=5000.0, metadata=positive())
+    level_margin_px: float = field(default=0.0, metadata=non_negative())
+    level_slack_weight: float = field(default=500.0, metadata=positive())
+
+    def __post_init__(self) -> None:
+        if self.level_margin_px > 0 and not self.soft:
+            raise ProfileError(
+                "level_margin_px",
+                "needs soft: true (a start inside the level margin would be infeasible)",
+            )
 
 
 @dataclass(frozen=True)

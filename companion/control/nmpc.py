@@ -97,12 +97,14 @@ class ProblemLayout:
     has_slack: bool
     carry: bool = False  # slack also carried as sigma after x_N (hpipm layout)
     n_vis_slack: int = 0  # soft visibility: e_0..e_N between sigma and x_N
+    nlevel: int = 0  # level-room rows per stage
+    n_level_slack: int = 0  # their slacks l_0..l_N, right after e_0..e_N
 
     def x_index(self, k: int) -> slice:
         """x_k in w, k = 1..N (x_0 is the parameter)."""
         if not 1 <= k <= self.n:
             raise IndexError(f"x_{k} is not a decision variable (1 <= k <= {self.n})")
-        tail = int(self.has_slack) + self.n_vis_slack
+        tail = int(self.has_slack) + self.n_vis_slack + self.n_level_slack
         base = k * (NX + NU) - NX + (tail if k == self.n else 0)
         return slice(base, base + NX)
 
@@ -112,6 +114,17 @@ class ProblemLayout:
         end of the horizon); an empty slice with hard rows."""
         base = self.slack_index + int(self.has_slack)
         return slice(base, base + self.n_vis_slack)
+
+    @property
+    def level_slack_index(self) -> slice:
+        """The level-room slacks l_0..l_N (empty without level rows)."""
+        base = self.vis_slack_index.stop
+        return slice(base, base + self.n_level_slack)
+
+    @property
+    def soft_slack_index(self) -> slice:
+        """Both slack blocks, e_0..e_N then l_0..l_N."""
+        return slice(self.vis_slack_index.start, self.level_slack_index.stop)
 
     @property
     def slack_index(self) -> int:
@@ -134,7 +147,7 @@ class ProblemLayout:
 
     @property
     def stage_g(self) -> int:
-        return NX + self.nvis
+        return NX + self.nvis + self.nlevel
 
 
 class _Problem:
@@ -182,6 +195,23 @@ class _Problem:
             )
         nvis = V.size1_out(0) if V is not None else 0
         soft = V is not None and vis_cfg.soft
+        # Level-room rows (soft, own slack): the target inside the image seen at level
+        # attitude with a wider margin, so the plan keeps room to tilt. Without them the
+        # NMPC descended from low starts near the edge into states where any braking tilt
+        # pushes the target out, which T = 0.4 s does not see coming.
+        VL = None
+        if soft and vis_cfg.level_margin_px > 0:
+            g_level = vis.image_geometry(vis_cfg.camera, desired_yaw, vis_cfg.level_margin_px)
+            level = ca.DM.zeros(NU)  # h = 0: hover thrust, level attitude
+            VL = ca.Function(
+                "VL",
+                [xs],
+                [
+                    g_level.f_px
+                    * ca.vertcat(*vis.aggregated_terms(xs, level, g_level, z_star, ca, 200.0))
+                ],
+            )
+        nlevel = VL.size1_out(0) if VL is not None else 0
         if soft and stage_local:
             raise ValueError(
                 "soft visibility rows need slacks that span stages, which hpipm's stage "
@@ -207,6 +237,7 @@ class _Problem:
         # Soft rows: V(x_k, u_k) - e_k <= 0, e_k >= 0 (one slack per predicted step, shared by
         # its edges: only one edge of a small target can be violated at a time).
         E = [ca.SX.sym(f"e{k}") for k in range(n + 1)] if soft else [0.0] * (n + 1)
+        L = [ca.SX.sym(f"l{k}") for k in range(n + 1)] if VL is not None else []
         eps2 = design.eps**2
         # hpipm (stage_local) admits no input at stage N, so the penalty's slack is carried as
         # an 8th "state" sigma of stage N, fed by a 5th input nu of stage N-1 (nu - sigma = 0).
@@ -239,12 +270,17 @@ class _Problem:
                 ubg.append(np.zeros(NX))
             if V is not None:
                 leq_zero(V(X[k], U[k]) - E[k], nvis)
+            if VL is not None:
+                # Also at k = 0 (a constant row there): every stage has the same rows.
+                leq_zero(VL(X[k]) - L[k], nlevel)
             if stage_local and V is not None and k == n - 1:
                 # hpipm: every row involves one stage, so the end of the horizon is written
                 # on F(x_{N-1}, u_{N-1}) (= x_N when feasible).
                 leq_zero(V(x_next, U[k]), nvis)
         if V is not None and not stage_local:
             leq_zero(V(X[n], U[n - 1]) - E[n], nvis)
+            if VL is not None:
+                leq_zero(VL(X[n]) - L[n], nlevel)
         e_n = X[n] - x_ref
         if mode == "penalty" and not carry:
             sigma = ca.SX.sym("sigma")
@@ -256,6 +292,11 @@ class _Problem:
             lbw.append(np.zeros(n + 1))
             ubw.append(np.full(n + 1, np.inf))
             J += vis_cfg.slack_weight * ca.sum1(ca.vertcat(*E))
+        if L:
+            w += L
+            lbw.append(np.zeros(n + 1))
+            ubw.append(np.full(n + 1, np.inf))
+            J += vis_cfg.level_slack_weight * ca.sum1(ca.vertcat(*L))
         w.append(X[n])
         lbw.append(-design.bounds[n])
         ubw.append(design.bounds[n])
@@ -282,6 +323,8 @@ class _Problem:
             has_slack=has_slack,
             carry=carry,
             n_vis_slack=(n + 1) if soft else 0,
+            nlevel=nlevel,
+            n_level_slack=len(L),
         )
         n_term = 0 if mode == "off" else 1
         # Stage structure for hpipm (stage_local): [u0 x1 u1 .. x_{N-1} u_{N-1} (nu) x_N
@@ -308,6 +351,8 @@ class _Problem:
             cols_u.append(uk)
         if soft:
             cols_e.append(ca.fmax(0, ca.mmax(V(xk, cols_u[-1]))))
+        if VL is not None:
+            cols_e += [ca.fmax(0, ca.mmax(VL(col))) for col in cols_x]
         e_out = ca.vertcat(*cols_e) if soft else ca.SX(0, 1)
         self.rollout = ca.Function(
             "rollout", [x_in], [ca.horzcat(*cols_x), ca.horzcat(*cols_u), e_out]
@@ -597,7 +642,7 @@ class RobustNMPC:
         self._ro_in = np.zeros(NX)
         self._ro_x = np.zeros(NX * (n + 1))
         self._ro_u = np.zeros(NU * n)
-        self._ro_e = np.zeros(self.layout.n_vis_slack)
+        self._ro_e = np.zeros(self.layout.n_vis_slack + self.layout.n_level_slack)
         self._ro_buf, self._ro_trigger = self.problem.rollout.buffer()
         self._ro_buf.set_arg(0, memoryview(self._ro_in))
         self._ro_buf.set_res(0, memoryview(self._ro_x))
@@ -707,10 +752,10 @@ class RobustNMPC:
         map_w[self._ui[:-NU]] = self._ui[NU:]  # u_k <- u_{k+1}
         map_w[self._xi[:-NX]] = self._xi[NX:]  # x_k <- x_{k+1}, x_{N-1} <- x_N
         sg = lay.stage_g
-        vs = lay.vis_slack_index
-        if lay.n_vis_slack:
-            # e_k <- e_{k+1}; the new last stage is the old end of the horizon (x_N, u_{N-1}).
-            map_w[vs.start : vs.stop - 1] = np.arange(vs.start + 1, vs.stop)
+        for vs in (lay.vis_slack_index, lay.level_slack_index):
+            if vs.stop > vs.start:
+                # e_k <- e_{k+1}; the new last stage is the old end of the horizon.
+                map_w[vs.start : vs.stop - 1] = np.arange(vs.start + 1, vs.stop)
         map_g = np.arange(lay.ng)
         map_g[: (n - 1) * sg] = np.arange(sg, n * sg)
         return map_w, map_g
@@ -744,7 +789,7 @@ class RobustNMPC:
     def _cold_start(self, x: np.ndarray) -> None:
         xs, us = self._rollout_feedback(x)
         self._pack(xs, us, self.backend.args["x0"])
-        self.backend.args["x0"][self.layout.vis_slack_index] = self._ro_e
+        self.backend.args["x0"][self.layout.soft_slack_index] = self._ro_e
         self.backend.args["lam_x0"][:] = 0.0
         self.backend.args["lam_g0"][:] = 0.0
 

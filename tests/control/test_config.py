@@ -65,6 +65,10 @@ def test_paper_experiment_is_expressible() -> None:
             {"visibility": {"enabled": True, "margin_px": 60, "slack_weight": 0}},
             "control.visibility.slack_weight",
         ),
+        (
+            {"visibility": {"enabled": True, "soft": False, "level_margin_px": 150}},
+            "control.visibility.level_margin_px",
+        ),
     ],
 )
 def test_errors_name_the_dotted_key(patch: dict, key: str) -> None:

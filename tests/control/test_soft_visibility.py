@@ -25,6 +25,8 @@ NEAR_EDGE = np.array([0.95, 0.0, 0.9, 0.0, 0.0, 0.0, 0.0])
 
 
 def _with_visibility(control, **changes):
+    # The level-room rows (their own test file) are off: here the real rows alone are compared.
+    changes = {"level_margin_px": 0.0} | changes
     cfg = dataclasses.replace(
         control, visibility=dataclasses.replace(control.visibility, **changes), dual_mode=False
     )
@@ -149,7 +151,8 @@ def test_a_late_start_near_the_edge_recovers_with_soft_rows_and_falls_back_with_
 
     def run(soft: bool):
         cfg = dataclasses.replace(
-            control, visibility=dataclasses.replace(control.visibility, soft=soft)
+            control,
+            visibility=dataclasses.replace(control.visibility, soft=soft, level_margin_px=0.0),
         )
         nmpc = RobustNMPC(cfg, design)
         slack: list[float] = []
