@@ -28,7 +28,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from companion.control import design as design_file
 from companion.control.nmpc import RobustNMPC, SolveResult
-from companion.control.setpoints import thrust_per_mass
+from companion.control.setpoints import rz, thrust_per_mass
 from companion.desired import desired_features
 from companion.flight_log import FlightLog
 from companion.link.config import with_instance
@@ -48,6 +48,7 @@ from companion.servo import (
     predict_settled,
     setpoint_for,
     state_vector,
+    window_mean_velocity,
 )
 from companion.supervisor.machine import Action, Observation, State, Supervisor
 from companion.vision.attitude import AttitudeLookupError
@@ -391,6 +392,11 @@ class Companion:
             tpm = thrust_per_mass(self._last_u)
             a_now = measured_accel_v(st.attitude.q, yaw, tpm)
             a_now[2] = self._vertical.at(now_us)
+            window_us = round(sv.velocity_window_s * 1e6)
+            mean = window_mean_velocity(st.velocity_samples, window_us) if window_us else None
+            if mean is not None:
+                v_mean, back_s = mean
+                x[4:] = rz(yaw).T @ v_mean + a_now * back_s
             tau = np.array([sv.attitude_lag_s, sv.attitude_lag_s, sv.thrust_lag_s])
             tau2 = np.array([sv.attitude_lag_t2_s2, sv.attitude_lag_t2_s2, 0.0])
             recent = itertools.islice(reversed(st.attitude_samples), JERK_SAMPLES)

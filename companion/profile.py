@@ -42,6 +42,11 @@ class ServoConfig:
     ``thrust_lag_s``: the vertical one's time constant (the motors, and in velocity output the
     autopilot's vertical velocity loop); ``actuation_delay_s``: the pure delay before a new
     command acts (solve and transport), not counted in the lags.
+    ``velocity_window_s``: the velocity the NMPC starts from is the mean of the estimates of
+    this last window (s), brought up to the newest one's time with the acceleration (the
+    tilt's horizontally, the modelled thrust response vertically): for an estimate with
+    white noise (the SITL's); 0 = the newest estimate alone (an EKF's output is already
+    smooth).
     ``late_fraction``: a solve that takes longer than this fraction of delta (autopilot time)
     is late; the previous plan's next input is used.
     ``status_rate_hz``: NAMED_VALUE_FLOAT / log rate to the GCS.
@@ -52,6 +57,7 @@ class ServoConfig:
     attitude_lag_s: float = field(default=0.06, metadata=non_negative())
     attitude_lag_t2_s2: float = field(default=0.0, metadata=non_negative())
     thrust_lag_s: float = field(default=0.0, metadata=non_negative())
+    velocity_window_s: float = field(default=0.0, metadata=non_negative())
     late_fraction: float = field(default=0.5, metadata=non_negative())
     status_rate_hz: float = field(default=2.0, metadata=non_negative())
 

@@ -143,6 +143,25 @@ class VerticalLag:
         self._pending.append((t_us + self.delay_us, float(h3)))
 
 
+def window_mean_velocity(
+    samples: Sequence[tuple[int, tuple[float, float, float]]], window_us: int
+) -> tuple[np.ndarray, float] | None:
+    """The mean (m/s, NED) of the velocity samples ``(time us, v)`` of the last ``window_us``
+    up to the newest, and how long before the newest sample the mean of their times lies
+    (s); None without samples. The mean has the noise of one sample over the square root of
+    their number; the caller brings it forward by that age."""
+    if not samples:
+        return None
+    t_new = samples[-1][0]
+    times, values = [], []
+    for t, v in reversed(samples):
+        if t_new - t > window_us:
+            break
+        times.append(t)
+        values.append(v)
+    return np.mean(values, axis=0), (t_new - sum(times) / len(times)) / 1e6
+
+
 def predict_settled(
     x: np.ndarray,
     u: np.ndarray,

@@ -100,6 +100,7 @@ link:
   telemetry_stale_s: 0.5
   offboard_prime_s: 0.5
   stream_rates_hz:               # ArduPilot streams nothing but HEARTBEAT until asked
+    HEARTBEAT: 5.0              # the mode: a GCS takeover seen within 0.2 s, not 1 s
     ATTITUDE_QUATERNION: 50.0
     LOCAL_POSITION_NED: 30.0
     EXTENDED_SYS_STATE: 5.0

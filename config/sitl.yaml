@@ -142,6 +142,7 @@ link:                             # companion <-> autopilot (companion/link); --
   telemetry_stale_s: 0.5
   offboard_prime_s: 0.5           # setpoints streamed this long before asking for OFFBOARD
   stream_rates_hz:
+    HEARTBEAT: 5.0                  # the mode: a GCS takeover seen within 0.2 s, not 1 s
     ATTITUDE_QUATERNION: 50.0
     LOCAL_POSITION_NED: 50.0        # the velocity the NMPC starts from: as fresh as it gets
     EXTENDED_SYS_STATE: 5.0
@@ -172,5 +173,6 @@ servo:
   attitude_lag_s: 0.097
   attitude_lag_t2_s2: 0.0039
   thrust_lag_s: 0.01
+  velocity_window_s: 0.05         # mean of 3 estimates at 50 Hz: the SITL's white noise / 1.7
   late_fraction: 0.5              # a solve slower than this fraction of delta is late
   status_rate_hz: 2.0

@@ -39,9 +39,12 @@ def _system_id() -> dict:
 
 
 def _default_streams() -> dict[str, float]:
-    # What the link itself consumes: attitude for the image de-rotation, velocity for the
-    # NMPC state, landed state for the supervisor, home for takeoff altitudes.
+    # What the link itself consumes: the mode (a HEARTBEAT at 1 Hz let a GCS takeover go
+    # unseen for up to 1 s, in which the companion could still hand back with a mode
+    # command of its own), attitude for the image de-rotation, velocity for the NMPC state,
+    # landed state for the supervisor, home for takeoff altitudes.
     return {
+        "HEARTBEAT": 5.0,
         "ATTITUDE_QUATERNION": 50.0,
         "LOCAL_POSITION_NED": 30.0,
         "EXTENDED_SYS_STATE": 5.0,

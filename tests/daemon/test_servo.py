@@ -17,6 +17,7 @@ from companion.servo import (
     horizontal_jerk_v,
     measured_accel_v,
     predict_settled,
+    window_mean_velocity,
 )
 
 Z_STAR = 1.0
@@ -140,6 +141,31 @@ def test_the_velocity_age_is_made_up_with_the_acceleration():
     assert old[4] - fresh[4] == pytest.approx(0.02)
     assert fresh[4] == pytest.approx(0.2 + 0.1 * 1.0)
     assert fresh[0] == pytest.approx(-0.1 * 0.2 / Z_STAR)  # s1 leads by tau s1'
+
+
+def test_the_window_mean_brought_forward_is_the_newest_velocity_with_less_noise():
+    # 50 Hz estimates of a steady acceleration, with white noise of 0.02 m/s.
+    a = np.array([1.5, -0.5, 0.8])
+    rng = np.random.default_rng(7)
+    errors_one, errors_mean = [], []
+    for trial in range(400):
+        t_us = [1_000_000 + 20_000 * k for k in range(10)]
+        true = [np.array([0.1, 0.2, 0.0]) + a * (t - t_us[0]) / 1e6 for t in t_us]
+        noisy = [v + rng.normal(0.0, 0.02, 3) for v in true]
+        samples = [(t, tuple(v)) for t, v in zip(t_us, noisy, strict=True)]
+        mean, back_s = window_mean_velocity(samples, 50_000)
+        assert back_s == pytest.approx(0.02)  # 3 samples in 50 ms: their mean is 20 ms back
+        estimate = mean + a * back_s
+        if trial == 0:  # without the noise it is exact
+            exact, _ = window_mean_velocity(
+                [(t, tuple(v)) for t, v in zip(t_us, true, strict=True)], 50_000
+            )
+            np.testing.assert_allclose(exact + a * back_s, true[-1], atol=1e-12)
+        errors_one.append(noisy[-1] - true[-1])
+        errors_mean.append(estimate - true[-1])
+    ratio = np.std(errors_mean) / np.std(errors_one)
+    assert ratio == pytest.approx(1 / math.sqrt(3), rel=0.15)
+    assert window_mean_velocity([], 50_000) is None
 
 
 def test_vertical_lag_replays_the_commands_through_a_first_order_lag():

@@ -8,6 +8,7 @@ arrives on the companion's port, frames drop and arrive late.
 
 from __future__ import annotations
 
+import csv
 import time
 from pathlib import Path
 
@@ -18,6 +19,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 SPEED = 2.0
+POSCTL = 3 << 16  # PX4 custom_mode of POSCTL (main mode 3)
 
 
 def states(res) -> list[str]:
@@ -96,6 +98,14 @@ def test_gcs_taking_the_vehicle_out_of_offboard_ends_the_servo(tmp_path: Path):
     after = seq[seq.index("pilot_took_over") + 1 :]
     assert after == ["done"], seq  # never took it back
     assert res.companion_exit == 0
+    # Seen at once: the HEARTBEAT (the only carrier of the mode) comes at 5 Hz, as the profile
+    # asks. At PX4's default 1 Hz a converging flight handed back with its own mode command
+    # 0.9 s after the GCS had taken over (campaign seed 1, flight 102).
+    with (res.out_dir / "truth.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    t_mode = next(float(r["t"]) for r in rows if int(r["custom_mode"]) == POSCTL)
+    seen = transition_time(res.companion, "pilot_took_over")
+    assert seen is not None and 0 <= seen - t_mode <= 0.35, (t_mode, seen)
 
 
 def test_garbage_on_the_companion_port_is_ignored(tmp_path: Path):
