@@ -21,13 +21,14 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from flightlib import ROOT, fly
+from flightlib import PROFILE, ROOT, fly
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=ROOT / "out" / "bench_latency")
     ap.add_argument("--flights", type=int, default=6)
+    ap.add_argument("--profile", type=Path, default=PROFILE, help="companion and SITL profile")
     args = ap.parse_args()
     print(
         f"{'flight':<8}{'frames':>8}{'median ms':>11}{'p99 ms':>9}{'max ms':>9}"
@@ -37,7 +38,7 @@ def main() -> int:
     shares: list[float] = []
     for i in range(args.flights):
         out = args.out / f"flight{i}"
-        fly(out, speed=1.0, timeout_s=120)
+        fly(out, speed=1.0, timeout_s=120, profile=args.profile)
         path = out / "companion_summary.json"
         if not path.exists():
             print(f"{i:<8}  no companion summary (see {out})")

@@ -1,22 +1,23 @@
 """Robust NMPC of the IBVS model: problem P (eq. (9)) and Algorithm 1, with a safe fallback.
 
 Decision vector (multiple shooting, stage-wise so structure-exploiting QP solvers see it):
-``w = (u_0, x_1, u_1, ..., x_{N-1}, u_{N-1}[, sigma][, e_0..e_N], x_N)`` with x (7, s and
-v^v in V), u (4, h in V [m/s^2] and psidot [rad/s]), sigma the terminal penalty's slack and
-e_k (px) the soft real-image rows' slacks; for hpipm, which admits no input at stage N, the
-terminal slack is carried as ``(u_{N-1}, nu), (x_N, sigma)`` with ``nu - sigma = 0`` (and the
-real-image rows must be hard). The measured state x_0 is the NLP's parameter ``p``, not a
-variable fixed by equal bounds: every QP is then 7 rows smaller (its KKT system 81 -> 74 rows
-at N = 4: the QPs 20 % faster, same solutions; measured). Constraints, in order: per stage
-``F(x_k, u_k) - x_{k+1} = 0`` (RK4 over delta, ``substeps``) then the real-image rows of
-(x_k, u_k) when enabled (``V(x_k, u_k) - e_k <= 0``, px); then those of the end of the horizon
+``w = (u_0, x_1, u_1, ..., x_{N-1}, u_{N-1}[, sigma][, e_0..e_N][, l_0..l_N], x_N)`` with x (7,
+s and v^v in V), u (4, h in V [m/s^2] and psidot [rad/s]), sigma the terminal penalty's slack,
+e_k (px) the soft real-image rows' slacks and l_k (px) the level-room rows'; for hpipm, which
+admits no input at stage N, the terminal slack is carried as ``(u_{N-1}, nu), (x_N, sigma)``
+with ``nu - sigma = 0`` (and the real-image rows must be hard). The measured state x_0 is the
+NLP's parameter ``p``, not a variable fixed by equal bounds: every QP is then 7 rows smaller
+(its KKT system 81 -> 74 rows at N = 4: the QPs 20 % faster, same solutions; measured).
+Constraints, in order: per stage ``F(x_k, u_k) - x_{k+1} = 0`` (RK4 over delta, ``substeps``)
+then the real-image rows of (x_k, u_k) when enabled (``V(x_k, u_k) - e_k <= 0``, px) and the
+level-room rows of x_k (``VL(x_k) - l_k <= 0``, px); then those of the end of the horizon
 (x_N, u_{N-1}) and the terminal row. A measured state outside X is solved from, not refused;
 the tightened boxes of the design file bound x_1..x_N (hard, as U).
 
 Cost: ``delta * sum_k (|x_k - xr|_Q^2 + |u_k|_R^2) + |x_N - xr|_P^2`` (+ ``rho * sigma`` with
-the terminal penalty, + ``slack_weight * sum_k e_k`` with soft real-image rows: exact L1
-penalties). Terminal modes: ``penalty`` (``|x_N - xr|_P^2 - eps^2 <= sigma``, sigma >= 0),
-``hard``, ``off``.
+the terminal penalty, + ``slack_weight * sum_k e_k`` with soft real-image rows and
+``level_slack_weight * sum_k l_k`` with the level-room rows: exact L1 penalties). Terminal
+modes: ``penalty`` (``|x_N - xr|_P^2 - eps^2 <= sigma``, sigma >= 0), ``hard``, ``off``.
 
 A solve tries, in order: the primary solver from the shifted previous solution, the primary
 from the rollout of the local law (a stale guess can stall the SQP), the backup QP solver,

@@ -131,11 +131,6 @@ def test_small_campaign_runs_every_flight_without_hang_and_handles_every_fault(c
 
 @pytest.mark.integration
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=False,
-    reason="issue 7: a flight starting low (< 2 m) near the image edge can still push a point "
-    "past it (the 0.4 s horizon), and a rare one crosses |v| <= 0.5 by < 0.01 m/s",
-)
 def test_small_campaign_has_no_violation_within_w_bar(ci_campaign):
     last, report, _ = ci_campaign
     bad = [
