@@ -424,7 +424,10 @@ def test_takeoff_offboard_velocity_attitude_watchdog_and_stop():
     assert out["holds_in_attitude_stall"] == 1
     assert out["mode_after_attitude_stall"] is FlightMode.OFFBOARD
 
-    assert 0.9e6 < out["held_after_us"] < 2.3e6  # COM_OF_LOSS_T = 1 s: nothing was sent
+    # COM_OF_LOSS_T = 1 s after the last setpoint: nothing was sent after the stop. Seen within
+    # the HEARTBEAT period (0.2 s); the last setpoint left up to a period before the stop, and
+    # the link's clock estimate errs by tens of ms at this speed.
+    assert 0.75e6 < out["held_after_us"] < 2.3e6
     assert any("offboard" in t.lower() for t in out["texts"])
 
 
