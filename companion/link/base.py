@@ -9,6 +9,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import math
 import time
 from collections.abc import Callable
 from typing import Any
@@ -120,6 +121,19 @@ class TelemetryWaits(VehicleLink):
             raise ModeTimeoutError(
                 f"HEARTBEAT did not show {mode.value} within {timeout_s:g} s"
                 f" (still {self._state.mode_label})"
+            ) from None
+
+    async def _heartbeat_after(self, local_s: float, what: str) -> None:
+        """Wait for a HEARTBEAT received after ``local_s`` (monotonic s): the mode it shows
+        follows a command ACKed before then. ModeTimeoutError after ``mode_timeout_s``."""
+        try:
+            await self._wait_for(
+                lambda: (self._state.last_heartbeat_local_s or -math.inf) > local_s,
+                self.cfg.mode_timeout_s,
+            )
+        except TimeoutError:
+            raise ModeTimeoutError(
+                f"no HEARTBEAT within {self.cfg.mode_timeout_s:g} s after {what}"
             ) from None
 
     async def sleep_autopilot(self, seconds: float) -> None:

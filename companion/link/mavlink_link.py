@@ -548,6 +548,10 @@ class MavlinkLink(TelemetryWaits):
             alt_amsl = self._state.home_amsl_m + altitude_m
         nan = math.nan
         await self._command_ok(mavlink.MAV_CMD_NAV_TAKEOFF, nan, 0, 0, nan, nan, nan, alt_amsl)
+        # The ACK can beat the next HEARTBEAT: until one comes the state still shows the mode
+        # the vehicle armed in (HOLD), which a caller waiting for "HOLD after the climb" takes
+        # for the climb's end. PX4 has switched to TAKEOFF before it ACKs.
+        await self._heartbeat_after(time.monotonic(), "NAV_TAKEOFF")
 
     async def land(self) -> None:
         self._guided_engaged = False

@@ -667,6 +667,9 @@ class MavsdkLink(TelemetryWaits):
                 22, "MAV_CMD_NAV_TAKEOFF", lambda: api.set_takeoff_altitude(float(altitude_m))
             )
         await self._run_action(22, "MAV_CMD_NAV_TAKEOFF", api.takeoff)
+        # As in the pymavlink link: the mode shown after the ACK is the armed one until the
+        # next HEARTBEAT.
+        await self._heartbeat_after(time.monotonic(), "NAV_TAKEOFF")
 
     async def land(self) -> None:
         await self._run_action(21, "MAV_CMD_NAV_LAND", self._action_api.land)

@@ -290,7 +290,8 @@ def test_takeoff_offboard_velocity_attitude_and_failsafe(tmp_path):
             await link.arm()
             assert s.armed
             await link.takeoff(2.5)  # above home: param7 = HOME_POSITION altitude + 2.5 m
-            await link.wait_mode(FlightMode.TAKEOFF, 3.0)
+            # Returned on a HEARTBEAT after the ACK: never the mode the vehicle armed in.
+            assert s.mode is FlightMode.TAKEOFF
             await link.wait_mode(FlightMode.HOLD, 20.0)
             await link.sleep_autopilot(1.0)
             assert s.position_ned[2] == pytest.approx(-2.5, abs=0.2) and s.in_air
