@@ -71,6 +71,7 @@ control:                        # the paper's experiment tuning (SPEC.md section
   visibility:
     enabled: true               # keep the target in the real image (camera:, target: above)
     margin_px: 20
+    level_margin_px: 200        # level-room rows: ~4 deg of tilt at f = 2714 px, as the SITL's 150
   design:
     kappa_fraction: 0.1
     lipschitz_samples: 20000
