@@ -37,7 +37,7 @@ from companion.link.factory import make_link
 from companion.link.interface import SentSetpoint
 from companion.link.setpoints import Setpoint, hold_velocity
 from companion.profile import Profile
-from companion.rotations import yaw_of
+from companion.rotations import roll_pitch_of, yaw_of
 from companion.servo import (
     VerticalLag,
     brake_input,
@@ -588,9 +588,7 @@ class Companion:
         row["feature_age_s"] = obs.feature_age_s if obs.feature_age_s is not None else math.nan
         att = self.link.state.attitude
         if att is not None:
-            w, x, y, z = att.q
-            row["roll"] = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-            row["pitch"] = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
+            row["roll"], row["pitch"] = roll_pitch_of(att.q)
             row["yaw"] = yaw_of(att.q)
         pos = self.link.state.position_ned
         if pos is not None:

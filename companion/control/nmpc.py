@@ -724,14 +724,19 @@ class RobustNMPC:
 
     def _pack(self, xs: np.ndarray, us: np.ndarray, out: np.ndarray) -> None:
         """Write the trajectory xs (N+1, 7) (x_0 is not a variable) and us (N, 4) into w."""
-        lay = self.layout
         out[self._xi] = xs[1:].ravel()
         out[self._ui] = us.ravel()
+        self._set_terminal_slack(out)
+
+    def _set_terminal_slack(self, w: np.ndarray) -> None:
+        """The terminal penalty's slack in ``w`` (and its hpipm carry): the smallest sigma
+        that its x_N satisfies, so a guess is feasible in the terminal row."""
+        lay = self.layout
         if lay.has_slack:
-            e = xs[lay.n] - self.x_ref
-            out[lay.slack_index] = max(0.0, float(e @ self.design.P @ e) - self.design.eps**2)
+            sigma = self._terminal_value(w[lay.x_index(lay.n)]) - self.design.eps**2
+            w[lay.slack_index] = max(0.0, sigma)
             if lay.carry:
-                out[-1] = out[lay.slack_index]
+                w[-1] = w[lay.slack_index]
 
     def _unpack(self, w: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(xs (N+1, 7) starting at the measured ``x0``, us (N, 4)) from w (new arrays)."""
@@ -778,11 +783,7 @@ class RobustNMPC:
             w[x_n] = self._f_out
             lam_x = lam_x[map_w]
             lam_g = lam_g[map_g]
-        if self.layout.has_slack:
-            e = w[x_n] - self.x_ref
-            w[self.layout.slack_index] = max(0.0, float(e @ self.design.P @ e) - self.design.eps**2)
-            if self.layout.carry:
-                w[-1] = w[self.layout.slack_index]
+        self._set_terminal_slack(w)
         a["x0"][:] = w
         a["lam_x0"][:] = lam_x
         a["lam_g0"][:] = lam_g

@@ -83,6 +83,7 @@ from companion.link.state import AttitudeSink, StatusText, TelemetryDecoder, Veh
 from companion.link.tlog import TlogWriter
 from companion.link.udp_relay import UdpTlogRelay
 from companion.link.url import SerialUrl, UdpUrl
+from companion.rotations import roll_pitch_of, yaw_of
 
 log = logging.getLogger("companion.link")
 sdk_log = logging.getLogger("companion.link.mavsdk")
@@ -111,11 +112,8 @@ def mavsdk_url(cfg: LinkConfig) -> str:
 
 def euler_from_quat(q: tuple[float, float, float, float]) -> tuple[float, float, float]:
     """(roll, pitch, yaw) in rad (ZYX) of ``q`` (w, x, y, z; body FRD -> NED)."""
-    w, x, y, z = q
-    roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-    pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
-    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    return roll, pitch, yaw
+    roll, pitch = roll_pitch_of(q)
+    return roll, pitch, yaw_of(q)
 
 
 def level_thrust(sp: AttitudeSetpoint) -> float:
