@@ -60,6 +60,7 @@ from companion.workers import DaemonExecutor
 log = logging.getLogger("companion")
 SERVO_STATES = (State.SERVOING, State.CONVERGED)
 POLL_S = 0.002  # wall-clock poll of the autopilot clock between ticks
+EXIT_JOIN_S = 1.0  # wait at exit for a worker's running call (a solve or a detection: ms)
 JERK_SAMPLES = 16  # attitude samples searched for the jerk baseline (>= 20 ms at 100 Hz)
 
 
@@ -177,8 +178,14 @@ class Companion:
                 task.cancel()
             await asyncio.gather(*self._tasks, return_exceptions=True)
             await self.link.close()
-            self._vision_pool.shutdown(wait=False, cancel_futures=True)
-            self._solver_pool.shutdown(wait=False, cancel_futures=True)
+            for pool in (self._vision_pool, self._solver_pool):
+                pool.shutdown(wait=False, cancel_futures=True)
+            # The last detection or solve may still be running: one left in native code when
+            # the interpreter finalizes aborts the process (exit -6 after a clean flight; seen
+            # in 1 of 6 MPEG-TS flights). Bounded, so a stuck solver cannot hold up the exit.
+            for pool in (self._vision_pool, self._solver_pool):
+                if not await asyncio.to_thread(pool.join, EXIT_JOIN_S):
+                    log.warning("%s worker still busy at exit", pool.name)
             if self.flight_log is not None:
                 self.flight_log.close()
 

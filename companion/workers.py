@@ -3,6 +3,11 @@
 ``ThreadPoolExecutor`` joins its workers when the interpreter exits, so one stuck native call
 (a solver that never returns) would keep the companion alive after it has handed the vehicle
 back. This executor's thread is a daemon: the process exits whatever it is doing.
+
+But a daemon thread still inside a native call (OpenCV, CasADi) when the interpreter
+finalizes aborts the whole process: Python ends it with ``pthread_exit`` as it wakes, and the
+unwind through C++ frames calls ``std::terminate``. So the owner waits for the running call
+with :meth:`DaemonExecutor.join`, bounded, after :meth:`~DaemonExecutor.shutdown`.
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ class DaemonExecutor(Executor):
         self._queue: queue.SimpleQueue[tuple[Future[Any], Callable[..., Any], tuple, dict] | None]
         self._queue = queue.SimpleQueue()
         self._closed = False
+        self.name = name
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
 
@@ -54,3 +60,9 @@ class DaemonExecutor(Executor):
         self._queue.put(None)
         if wait:
             self._thread.join()
+
+    def join(self, timeout_s: float) -> bool:
+        """After :meth:`shutdown`: wait up to ``timeout_s`` (s) for the call still running;
+        True when the thread has ended."""
+        self._thread.join(timeout_s)
+        return not self._thread.is_alive()

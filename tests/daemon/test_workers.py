@@ -51,3 +51,21 @@ def test_a_stuck_call_does_not_keep_the_process_alive():
     proc = subprocess.run([sys.executable, "-c", code], timeout=30)
     assert proc.returncode == 3
     assert time.monotonic() - t0 < 10
+
+
+def test_join_waits_for_the_running_call_and_is_bounded():
+    ex = DaemonExecutor("t")
+    started, done = threading.Event(), threading.Event()
+    ex.submit(lambda: (started.set(), time.sleep(0.2), done.set()))
+    assert started.wait(5.0)  # running, so shutdown's cancel_futures cannot drop it
+    ex.shutdown(wait=False, cancel_futures=True)
+    assert ex.join(5.0) and done.is_set()  # the running call finished, the thread ended
+    stuck = DaemonExecutor("stuck")
+    release = threading.Event()
+    stuck.submit(release.wait, 30)
+    stuck.shutdown(wait=False)
+    t0 = time.monotonic()
+    assert not stuck.join(0.2)  # still busy: join gives up after its timeout
+    assert 0.15 < time.monotonic() - t0 < 2.0
+    release.set()
+    assert stuck.join(5.0)
