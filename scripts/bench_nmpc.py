@@ -217,7 +217,8 @@ def main(argv: list[str]) -> int:
         design4,
     )
     configs = [
-        ("DEFAULT sqpmethod/qrqp (qpoases, ipopt)", {}),
+        ("DEFAULT sqpmethod/qrqp whole C (qpoases, ipopt)", {}),
+        ("sqpmethod/qrqp, jit functions only", {"generate_solver": False}),
         ("sqpmethod/qrqp, no jit", {"jit": False}),
         ("sqpmethod/qrqp, no backup, no rescue", {"backup_qpsol": "none", "rescue": "none"}),
         ("sqpmethod/qrqp, tol 1e-6", {"tol": 1e-6}),
@@ -240,7 +241,7 @@ def main(argv: list[str]) -> int:
         d = design_mod.design(cfg, z_star)
         ref_n = build("opti + ipopt defaults", with_solver(cfg, method="opti_ipopt", jit=False), d)
         oth = [
-            build("DEFAULT sqpmethod/qrqp (qpoases, ipopt)", cfg, d),
+            build("DEFAULT sqpmethod/qrqp whole C (qpoases, ipopt)", cfg, d),
             build(
                 "sqpmethod/hpipm, no backup",
                 with_solver(cfg, qpsol="hpipm", backup_qpsol="none"),

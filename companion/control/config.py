@@ -85,7 +85,10 @@ class SolverConfig:
     ``max_iter`` bounds the SQP iterations (few: a failing attempt should hand over early),
     ``qp_max_iter`` qrqp's iterations per QP (null: ``max(20, 200 // N)``, 50 at N = 4).
     ``jit`` compiles the problem's functions with gcc (cached under ``cache_dir``); without a
-    compiler it falls back to the interpreted path with a logged warning. ``options`` are
+    compiler it falls back to the interpreted path with a logged warning. With ``jit`` and
+    ``generate_solver``, sqpmethod with qrqp is generated whole as C (the SQP loop and the QP
+    solver too, not only the problem's functions: same iterates, less time per solve); other
+    plugins compile only the functions. ``options`` are
     passed to the CasADi plugin as they are (they override the tuned defaults).
     """
 
@@ -94,6 +97,7 @@ class SolverConfig:
     backup_qpsol: Literal["none", "qrqp", "hpipm", "osqp", "qpoases"] = "qpoases"
     rescue: Literal["none", "ipopt"] = "ipopt"
     jit: bool = True
+    generate_solver: bool = True
     rti: bool = False
     max_iter: int = field(default=15, metadata=positive())
     qp_max_iter: int | None = field(

@@ -1,9 +1,12 @@
-"""Compile an NLP solver's functions with gcc once, cache the shared object, reuse it.
+"""Compile an NLP solver to C with gcc once, cache the shared object, reuse it.
 
-CasADi's ``jit`` option recompiles at every start; here the solver's generated C code is hashed
-and the ``.so`` stored as ``<cache_dir>/<name>_<hash>.so``, so the daemon and the tests compile
-each problem once per machine. No compiler, or a failing one, returns None and the caller uses
-the interpreted functions (with a logged warning) instead of failing.
+Two depths: :func:`compiled_solver_library` compiles the solver's *functions* (model,
+derivatives; the algorithm stays CasADi's C++), :func:`generated_solver_library` the *whole
+solver* (the SQP loop and its QP solver as generated C, plus any extra functions). CasADi's
+``jit`` option recompiles at every start; here the generated C code is hashed and the ``.so``
+stored as ``<cache_dir>/<name>_<hash>.so``, so the daemon and the tests compile each problem
+once per machine. No compiler, or a failing one, returns None and the caller uses the
+interpreted path (with a logged warning) instead of failing.
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ import os
 import shutil
 import subprocess
 import tempfile
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import casadi as ca
@@ -21,6 +25,9 @@ import casadi as ca
 log = logging.getLogger(__name__)
 
 CFLAGS = ("-O2", "-fPIC", "-shared")
+# A generated solver keeps one static memory slot per live instance (CasADi's default is 1:
+# a second RobustNMPC of the same problem in one process would find none and crash).
+INSTANCES = 256
 
 
 def compiler() -> str | None:
@@ -33,6 +40,34 @@ def compiler() -> str | None:
 
 def compiled_solver_library(solver: ca.Function, name: str, cache_dir: str | Path) -> Path | None:
     """Path of a shared library with ``solver``'s dependencies compiled, or None (warned)."""
+    return _compiled(name, cache_dir, lambda path: solver.generate_dependencies(path))
+
+
+def generated_solver_library(
+    functions: Sequence[ca.Function],
+    name: str,
+    cache_dir: str | Path,
+    edit: Callable[[str], str] | None = None,
+) -> Path | None:
+    """Path of a shared library with every function of ``functions`` generated whole (an
+    nlpsol with its algorithm), loadable with ``ca.external(f.name(), path)``, or None
+    (warned). ``edit`` may rewrite the generated source before it is compiled."""
+
+    def write(path: str) -> None:
+        gen = ca.CodeGenerator(path, {"with_header": False})
+        for f in functions:
+            gen.add(f)
+        gen.generate()
+        if edit is not None:
+            source = Path(path).read_text()
+            Path(path).write_text(edit(source))
+
+    return _compiled(name, cache_dir, write, (f"-DCASADI_MAX_NUM_THREADS={INSTANCES}",))
+
+
+def _compiled(
+    name: str, cache_dir: str | Path, write: Callable[[str], object], flags: Sequence[str] = ()
+) -> Path | None:
     cc = compiler()
     if cc is None:
         log.warning("no C compiler found: NMPC runs without code generation (slower)")
@@ -43,19 +78,20 @@ def compiled_solver_library(solver: ca.Function, name: str, cache_dir: str | Pat
         with tempfile.TemporaryDirectory(dir=cache) as tmp:
             cwd = os.getcwd()
             try:
-                # generate_dependencies writes into the working directory.
+                # CasADi's generators write into the working directory.
                 os.chdir(tmp)
-                solver.generate_dependencies(f"{name}.c")
+                write(f"{name}.c")
             finally:
                 os.chdir(cwd)
             source = Path(tmp, f"{name}.c").read_bytes()
-            key = hashlib.sha256(source + " ".join(CFLAGS).encode()).hexdigest()[:16]
+            cflags = (*CFLAGS, *flags)
+            key = hashlib.sha256(source + " ".join(cflags).encode()).hexdigest()[:16]
             target = cache / f"{name}_{key}.so"
             if target.exists():
                 return target
             built = Path(tmp, f"{name}.so")
             proc = subprocess.run(
-                [cc, *CFLAGS, f"{name}.c", "-o", built.name, "-lm"],
+                [cc, *cflags, f"{name}.c", "-o", built.name, "-lm"],
                 cwd=tmp,
                 capture_output=True,
                 text=True,

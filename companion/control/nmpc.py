@@ -29,6 +29,7 @@ returns the last plan's next input (Theorem 1's candidate) or ``K (x - xr)`` sat
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import enum
 import logging
 import math
@@ -45,7 +46,7 @@ import numpy as np
 from companion.control import visibility as vis
 from companion.control.config import ControlConfig, SolverConfig
 from companion.control.design import Design, design_inputs, fingerprint
-from companion.control.jit import compiled_solver_library
+from companion.control.jit import compiled_solver_library, generated_solver_library
 from companion.control.model import NU, NX, X_REF, f_casadi, rk4
 
 log = logging.getLogger(__name__)
@@ -515,6 +516,104 @@ class _NlpsolBackend:
         )
 
 
+# Edits that make the generated SQP loop report its iteration count (it keeps it in a local).
+_ITER_DECL = "casadi_int iter_count=0;"
+_ITER_STEP = "iter_count++;"
+_ITER_GLOBAL = "nmpc_sqp_iterations"
+
+
+def _count_iterations(source: str) -> str:
+    """``source`` with the SQP loop's count kept in a global and an exported getter
+    (``<_ITER_GLOBAL>()``); unchanged when the anchors are not there exactly once (another
+    CasADi's generator), and then the iterations read as -1."""
+    if source.count(_ITER_DECL) != 1 or source.count(_ITER_STEP) != 1:
+        return source
+    source = source.replace(_ITER_DECL, f"{_ITER_DECL}\n  {_ITER_GLOBAL}_last = 0;")
+    source = source.replace(_ITER_STEP, f"{_ITER_STEP}\n    {_ITER_GLOBAL}_last = iter_count;")
+    # The global goes right before the solver's function, which uses it.
+    at = source.rfind("\nstatic int ", 0, source.index(_ITER_DECL)) + 1
+    head = f"static casadi_int {_ITER_GLOBAL}_last = 0;\n"
+    getter = (
+        f"\nCASADI_SYMBOL_EXPORT long long {_ITER_GLOBAL}(void) "
+        f"{{ return (long long) {_ITER_GLOBAL}_last; }}\n"
+    )
+    return source[:at] + head + source[at:] + getter
+
+
+class _GeneratedBackend:
+    """sqpmethod + qrqp generated whole as C (the SQP loop and the QP solver compiled, no
+    CasADi C++ on the call path), with a compiled KKT check beside it.
+
+    The generated solver returns no statistics: success is judged as CasADi's sqpmethod
+    judges it (primal violation and the Lagrangian's gradient, inf-norms, both <= tol at the
+    returned point), by a second generated function; the iteration count comes from an edit
+    of the generated source (:func:`_count_iterations`). Raises RuntimeError when this
+    machine cannot compile it (the caller then uses :class:`_NlpsolBackend`).
+    """
+
+    def __init__(self, problem: _Problem, cfg: SolverConfig, name: str):
+        plugin, opts = _nlpsol_options(cfg, problem.structure)
+        with _quiet_stdout():
+            solver = ca.nlpsol(name, plugin, problem.nlp, opts | {"calc_lam_p": False})
+        nlp = problem.nlp
+        w, p = nlp["x"], nlp["p"]
+        ng = nlp["g"].shape[0]
+        lbx, ubx = ca.SX.sym("lbx", w.shape[0]), ca.SX.sym("ubx", w.shape[0])
+        lbg, ubg = ca.SX.sym("lbg", ng), ca.SX.sym("ubg", ng)
+        lam_x, lam_g = ca.SX.sym("lam_x", w.shape[0]), ca.SX.sym("lam_g", ng)
+        g = nlp["g"]
+        grad = ca.gradient(nlp["f"] + ca.dot(lam_g, g), w) + lam_x
+        viol = ca.vertcat(lbx - w, w - ubx, lbg - g, g - ubg, 0)
+        kkt = ca.Function(
+            f"{name}_kkt",
+            [w, p, lbx, ubx, lbg, ubg, lam_x, lam_g],
+            [ca.mmax(viol), ca.norm_inf(grad)],
+        )
+        lib = generated_solver_library(
+            [solver, kkt], f"{name}_gen", cfg.cache_dir, _count_iterations
+        )
+        if lib is None:
+            raise RuntimeError("the generated solver could not be compiled")
+        self.solver = ca.external(name, str(lib))
+        self.kkt = ca.external(kkt.name(), str(lib))
+        try:
+            self._iterations = getattr(ctypes.CDLL(str(lib)), _ITER_GLOBAL)
+            self._iterations.restype = ctypes.c_longlong
+        except AttributeError:
+            self._iterations = None
+        self.tol = cfg.tol
+        self.label = f"{plugin}/{cfg.qpsol}"
+        self.compiled = True
+        self.args, self.res = _buffers(problem)
+        self.buf, self.trigger = self.solver.buffer()
+        for i, key in enumerate(self.solver.name_in()):
+            self.buf.set_arg(i, memoryview(self.args[key]))
+        for i, key in enumerate(self.solver.name_out()):
+            self.buf.set_res(i, memoryview(self.res[key]))
+        self._pr_inf, self._du_inf = np.zeros(1), np.zeros(1)
+        self.kbuf, self.ktrigger = self.kkt.buffer()
+        r, a = self.res, self.args
+        for i, arr in enumerate(
+            (r["x"], a["p"], a["lbx"], a["ubx"], a["lbg"], a["ubg"], r["lam_x"], r["lam_g"])
+        ):
+            self.kbuf.set_arg(i, memoryview(arr))
+        self.kbuf.set_res(0, memoryview(self._pr_inf))
+        self.kbuf.set_res(1, memoryview(self._du_inf))
+
+    def run(self) -> tuple[bool, str, int]:
+        try:
+            self.trigger()
+        except RuntimeError as exc:  # a nonzero return (a failed QP): the next attempt runs
+            return False, f"generated solver failed: {exc}", -1
+        iters = int(self._iterations()) if self._iterations is not None else -1
+        self.ktrigger()
+        pr_inf, du_inf = self._pr_inf[0], self._du_inf[0]
+        # NaN fails both comparisons.
+        if pr_inf < self.tol and du_inf < self.tol:
+            return True, "Solve_Succeeded", iters
+        return False, f"not converged (primal {pr_inf:.1e}, dual {du_inf:.1e})", iters
+
+
 class _OptiBackend:
     """CasADi Opti + IPOPT at its default options: the paper's set-up (a reference, slower)."""
 
@@ -580,6 +679,9 @@ def _box(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return 0.5 * (lo + hi), 0.5 * (hi - lo)
 
 
+_Backend = _NlpsolBackend | _GeneratedBackend | _OptiBackend
+
+
 class RobustNMPC:
     """Problem P solved every ``delta_s`` (Algorithm 1), with dual mode and a safe fallback.
 
@@ -618,9 +720,9 @@ class RobustNMPC:
         self.layout = self.problem.layout
         solver_name = name or f"nmpc_{cfg.method}_{cfg.qpsol}_n{self.layout.n}"
         if cfg.method == "opti_ipopt":
-            self.backend: _NlpsolBackend | _OptiBackend = _OptiBackend(self.problem, cfg)
+            self.backend: _Backend = _OptiBackend(self.problem, cfg)
         else:
-            self.backend = _NlpsolBackend(self.problem, cfg, solver_name)
+            self.backend = self._primary(cfg, solver_name)
         self.backup: _NlpsolBackend | None = None
         if cfg.method == "sqpmethod" and cfg.backup_qpsol not in ("none", cfg.qpsol):
             # The primary's QP options (cfg.options["qpsol_options"]) are not the backup's.
@@ -638,7 +740,13 @@ class RobustNMPC:
             self.rescue = _NlpsolBackend(
                 self.problem, rescue_cfg, f"nmpc_ipopt_rescue_n{self.layout.n}"
             )
-        self._warm_src: _NlpsolBackend | _OptiBackend = self.backend
+        self._warm_src: _Backend = self.backend
+        spares = [(b, False) for b in (self.backup, self.rescue) if b is not None]
+        # The attempts of a solve (backend, from the cold start?), by "warm start available".
+        self._plans: dict[bool, tuple[tuple[_Backend, bool], ...]] = {
+            False: ((self.backend, False), *spares),
+            True: ((self.backend, False), (self.backend, True), *spares),
+        }
         n = self.layout.n
         self._ro_in = np.zeros(NX)
         self._ro_x = np.zeros(NX * (n + 1))
@@ -659,6 +767,10 @@ class RobustNMPC:
         self._xi = self.layout.x_flat
         self._ui = self.layout.u_flat
         self._shift_maps_cache = self._shift_maps()
+        self._xn = self.layout.x_index(n)
+        self._eps2 = float(design.eps) ** 2
+        self._P = np.ascontiguousarray(design.P, dtype=float)
+        self._u_last = self.layout.u_index(n - 1)
         self._mid_w, self._half_w = _box(self.problem.lbw, self.problem.ubw)
         self._mid_g, self._half_g = _box(self.problem.lbg, self.problem.ubg)
         self._scratch_w = np.empty_like(self._mid_w)
@@ -667,6 +779,16 @@ class RobustNMPC:
         self._t_prev: float | None = None
         self._plan_u: np.ndarray | None = None
         self.warmup()
+
+    def _primary(self, cfg: SolverConfig, name: str) -> _NlpsolBackend | _GeneratedBackend:
+        """The generated whole solver where it applies and compiles, else the nlpsol."""
+        whole = cfg.jit and cfg.generate_solver and cfg.method == "sqpmethod"
+        if whole and cfg.qpsol == "qrqp" and not cfg.rti:
+            try:
+                return _GeneratedBackend(self.problem, cfg, name)
+            except RuntimeError as exc:
+                log.warning("%s: the NMPC runs CasADi's sqpmethod instead", exc)
+        return _NlpsolBackend(self.problem, cfg, name)
 
     @property
     def compiled(self) -> bool:
@@ -733,7 +855,7 @@ class RobustNMPC:
         that its x_N satisfies, so a guess is feasible in the terminal row."""
         lay = self.layout
         if lay.has_slack:
-            sigma = self._terminal_value(w[lay.x_index(lay.n)]) - self.design.eps**2
+            sigma = self._terminal_value(w[self._xn]) - self._eps2
             w[lay.slack_index] = max(0.0, sigma)
             if lay.carry:
                 w[-1] = w[lay.slack_index]
@@ -770,19 +892,14 @@ class RobustNMPC:
         """Shift the previous solution and multipliers ``steps`` stages earlier."""
         a, r = self.backend.args, self._warm_src.res
         map_w, map_g = self._shift_maps_cache
-        x_n = self.layout.x_index(self.layout.n)
-        u_last = self.layout.u_index(self.layout.n - 1)
-        w = r["x"]
-        lam_x = r["lam_x"]
-        lam_g = r["lam_g"]
+        w, lam_x, lam_g = r["x"], r["lam_x"], r["lam_g"]
         for _ in range(steps):
-            self._f_in[0][:] = w[x_n]
-            self._f_in[1][:] = w[u_last]
+            self._f_in[0][:] = w[self._xn]
+            self._f_in[1][:] = w[self._u_last]
             self._f_trigger()
             w = w[map_w]
-            w[x_n] = self._f_out
-            lam_x = lam_x[map_w]
-            lam_g = lam_g[map_g]
+            w[self._xn] = self._f_out
+            lam_x, lam_g = lam_x[map_w], lam_g[map_g]
         self._set_terminal_slack(w)
         a["x0"][:] = w
         a["lam_x0"][:] = lam_x
@@ -795,7 +912,7 @@ class RobustNMPC:
         self.backend.args["lam_x0"][:] = 0.0
         self.backend.args["lam_g0"][:] = 0.0
 
-    def _usable(self, backend: _NlpsolBackend | _OptiBackend) -> bool:
+    def _usable(self, backend: _Backend) -> bool:
         """The backend's last result is finite and within bounds and constraints (tolerances)."""
         # Box [lo, hi] as |v - mid| <= half (infinite sides replaced by a huge half-width);
         # NaN propagates through max and fails the comparison, so no isfinite pass is needed.
@@ -811,7 +928,7 @@ class RobustNMPC:
 
     def _terminal_value(self, x_n: np.ndarray) -> float:
         e = x_n - self.x_ref
-        return float(e @ self.design.P @ e)
+        return float(e @ self._P @ e)
 
     # ---------------------------------------------------------------- the step
     def solve(self, x: np.ndarray, t_s: float | None = None) -> SolveResult:
@@ -869,7 +986,7 @@ class RobustNMPC:
         if x.size != NX or not np.abs(x).max() <= MAX_STATE:
             status = SolveStatus.INVALID_INPUT
             return self._fallback_result(x, t_s, t0, status, "state not finite or not (7,)")
-        inside = self._terminal_value(x) <= self.design.eps**2
+        inside = self._terminal_value(x) <= self._eps2
         if inside and self.config.dual_mode:
             xs, us = self._rollout_feedback(x)
             self._have_warm = False
@@ -882,7 +999,7 @@ class RobustNMPC:
                 iterations=0,
                 solve_time_s=time.perf_counter() - t0,
                 in_terminal_set=True,
-                hard_terminal_ok=self._terminal_value(xs[-1]) <= self.design.eps**2,
+                hard_terminal_ok=self._terminal_value(xs[-1]) <= self._eps2,
                 used_fallback=False,
                 t_s=t_s,
             )
@@ -902,18 +1019,12 @@ class RobustNMPC:
         # solver, then the IPOPT rescue. IPOPT second was worse: its interior multipliers
         # then warm the next qrqp solve badly (at N = 20, 25 of 600 solves went to IPOPT at
         # 60-80 ms each, against 4 to qpOASES; measured).
-        plan: list[tuple[_NlpsolBackend | _OptiBackend, bool]] = [(self.backend, False)]
-        if warm:
-            plan.append((self.backend, True))
-        if self.backup is not None:
-            plan.append((self.backup, False))
-        if self.rescue is not None:
-            plan.append((self.rescue, False))
+        plan = self._plans[warm]
         iters = 0
         ok, status_text, usable = False, "", False
         backend = self.backend
         # A feasible but unconverged iterate (stalled SQP) is kept only if nothing converges.
-        spare: tuple[np.ndarray, float, str, _NlpsolBackend | _OptiBackend] | None = None
+        spare: tuple[np.ndarray, float, str, _Backend] | None = None
         for backend, cold in plan:
             if cold:
                 self._cold_start(x)
@@ -944,7 +1055,8 @@ class RobustNMPC:
         if usable:
             self._t_prev = t_s
             xs, us = self._unpack(w, x)
-            u = np.clip(us[0], -self.u_max, self.u_max)
+            # np.minimum/maximum: np.clip costs several microseconds on a (4,) array.
+            u = np.minimum(np.maximum(us[0], -self.u_max), self.u_max)
             # An unconverged iterate is no basis for the next warm start.
             self._have_warm = ok or self.config.solver.rti
             self._plan_u = us
@@ -959,7 +1071,7 @@ class RobustNMPC:
                 iterations=iters,
                 solve_time_s=time.perf_counter() - t0,
                 in_terminal_set=inside,
-                hard_terminal_ok=self._terminal_value(xs[-1]) <= self.design.eps**2 + 1e-9,
+                hard_terminal_ok=self._terminal_value(xs[-1]) <= self._eps2 + 1e-9,
                 used_fallback=False,
                 cost=cost,
                 message=status_text,

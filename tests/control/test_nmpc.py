@@ -105,7 +105,8 @@ def test_failure_after_a_plan_applies_the_plans_next_input(paper_config, design)
     first = nmpc.solve(S0, t_s=0.0)
     nmpc._plan_u = first.u_pred  # a plan from a good solve, then the solver raises
     nmpc._t_prev = 0.0
-    nmpc.backend.args["lbg"][0] = 1.0  # lbg > ubg: CasADi refuses the problem
+    for backend in (nmpc.backend, nmpc.backup, nmpc.rescue):
+        backend.args["lbg"][0] = 1.0  # lbg > ubg: no solver answers (CasADi's C++ raises)
     res = nmpc.solve(first.x_pred[1], t_s=0.1)
     assert res.used_fallback and res.fallback == "shifted_plan"
     np.testing.assert_allclose(res.u, first.u_pred[1])
