@@ -35,7 +35,7 @@ from companion.link.config import with_instance
 from companion.link.errors import LinkError, ProfileMismatchError
 from companion.link.factory import make_link
 from companion.link.interface import SentSetpoint
-from companion.link.setpoints import Setpoint, hold_velocity
+from companion.link.setpoints import Setpoint, climb_velocity, hold_velocity
 from companion.profile import Profile
 from companion.rotations import roll_pitch_of, yaw_of
 from companion.servo import (
@@ -325,6 +325,7 @@ class Companion:
             in_terminal_set=in_set,
             solver_failures=self._solver_failures,
             stop_requested=self._stop,
+            height_m=None if st.position_ned is None else -st.position_ned[2],
         )
 
     async def _tick(self, now_us: int) -> Action:
@@ -340,6 +341,8 @@ class Companion:
                 await self._probe_solver(now_us)
             if action == Action.START_OFFBOARD:
                 self._command(self.link.start_offboard(), "start offboard")
+        elif action == Action.SEARCH:
+            self.link.set_setpoint(climb_velocity(self.profile.supervisor.search_climb_m_s))
         elif action == Action.STOP_STREAMING:
             self.link.stop_streaming()
         elif action == Action.ARM:

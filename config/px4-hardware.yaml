@@ -112,6 +112,7 @@ supervisor:
   t_lost_s: 0.5
   t_abort_s: 5.0
   abort_action: hold
+  search_climb_m_s: 0.0         # engaged without the target: hold (no climb of its own)
   resume_after_link_loss: false # after a link loss the pilot decides
   max_solver_failures: 3
   converged_dwell_s: 1.0

@@ -157,6 +157,9 @@ supervisor:                       # times are seconds of the autopilot's clock
   t_lost_s: 0.5                   # no valid frame for this long: hold (zero velocity / level)
   t_abort_s: 5.0                  # lost this long: abort_action
   abort_action: hold              # hold = hand back in AUTO_LOITER; land
+  search_climb_m_s: 0.3           # engaged with the target out of view (a restart, a resume
+                                  # after a link loss): climb to takeoff_altitude_m to look for
+                                  # it; at 3 m every s with |s1|, |s2| <= 1 is wholly in view
   resume_after_link_loss: true
   max_solver_failures: 3          # consecutive fallbacks before holding
   converged_dwell_s: 1.0          # inside Omega(eps) this long = converged

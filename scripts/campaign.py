@@ -438,14 +438,17 @@ def _fault_handled(
         if "link_lost" not in seq:
             return False
         after = seq[seq.index("link_lost") + 1 :]
-        return bool(after) and after[0] == "priming" and "servoing" in after
+        # Resumed: servoing again, or searching for a target the failsafe's drift hid.
+        return (
+            bool(after) and after[0] == "priming" and bool({"servoing", "searching"} & set(after))
+        )
     if fault == "companion_killed":
         if kill_t is None or len(runs) < 2:
             return False
         t, mode = truth["t"], truth["custom_mode"]
         # kill_t is the killed run's last flushed tick, up to ~1 s (10 rows) before the kill
         held = bool(np.any((t > kill_t) & (t < kill_t + 5.0) & (mode == HOLD_MODE)))
-        return held and "servoing" in runs[-1]
+        return held and bool({"servoing", "searching"} & set(runs[-1]))
     if fault == "gcs_takeover":
         if "pilot_took_over" not in seq:
             return False

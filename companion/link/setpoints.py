@@ -81,6 +81,11 @@ def hold_velocity() -> VelocitySetpoint:
     return VelocitySetpoint((0.0, 0.0, 0.0), None, 0.0)
 
 
+def climb_velocity(rate_m_s: float) -> VelocitySetpoint:
+    """Climb straight up at ``rate_m_s`` (m/s; NED velocity (0, 0, -rate)), no yaw rate."""
+    return VelocitySetpoint((0.0, 0.0, -rate_m_s), None, 0.0)
+
+
 def hold_attitude(yaw: float, hover_thrust: float) -> AttitudeSetpoint:
     """Hold: level attitude at heading ``yaw`` (rad, NED) with the hover thrust (0..1)."""
     return AttitudeSetpoint(quat_from_euler(0.0, 0.0, yaw), 0.0, hover_thrust)

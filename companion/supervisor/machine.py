@@ -6,7 +6,8 @@
 microseconds, so the machine behaves the same against a SITL running 10x faster than real time.
 
 States (see :class:`State`): CONNECTING -> WAITING -> [ARMING -> TAKING_OFF] -> PRIMING ->
-SERVOING <-> TARGET_LOST / SOLVER_HOLD -> CONVERGED -> FINISHING -> DONE, and the exits:
+[SEARCHING ->] SERVOING <-> TARGET_LOST / SOLVER_HOLD -> CONVERGED -> FINISHING -> DONE
+(SEARCHING: engaged without the target in view, climbing to look for it), and the exits:
 LINK_LOST (telemetry stale: stop commanding), PILOT_TOOK_OVER (someone left OFFBOARD: stop
 at once, never take it back), ABORTING (target lost too long), STOPPING (SIGINT/SIGTERM).
 """
@@ -29,6 +30,7 @@ class State(enum.StrEnum):
     ARMING = "arming"
     TAKING_OFF = "taking_off"
     PRIMING = "priming"
+    SEARCHING = "searching"
     SERVOING = "servoing"
     TARGET_LOST = "target_lost"
     SOLVER_HOLD = "solver_hold"
@@ -49,6 +51,7 @@ class Action(enum.StrEnum):
     TAKEOFF = "takeoff"
     STREAM_HOLD = "stream_hold"  # stream the hold setpoint (zero velocity / level attitude)
     START_OFFBOARD = "start_offboard"  # keep streaming hold and request OFFBOARD
+    SEARCH = "search"  # stream the search climb (velocity up, level)
     SERVO = "servo"  # stream the NMPC's setpoint
     STOP_STREAMING = "stop_streaming"  # stop sending setpoints at once
     HAND_BACK = "hand_back"  # stop streaming, ask the autopilot to hold position
@@ -58,14 +61,23 @@ class Action(enum.StrEnum):
 
 # States in which the companion streams setpoints with OFFBOARD active.
 COMMANDING = frozenset(
-    {State.SERVOING, State.TARGET_LOST, State.SOLVER_HOLD, State.CONVERGED, State.STOPPING}
+    {
+        State.SEARCHING,
+        State.SERVOING,
+        State.TARGET_LOST,
+        State.SOLVER_HOLD,
+        State.CONVERGED,
+        State.STOPPING,
+    }
 )
+SEARCH_TOL_M = 0.05  # a search climb within this of its height has arrived
 
 
 @dataclass(frozen=True)
 class Observation:
     """One tick's view: autopilot time ``t_us``; ``feature_age_s`` since the last valid
-    feature vector (None if never); ``solver_failures`` consecutive failed solves."""
+    feature vector (None if never); ``solver_failures`` consecutive failed solves;
+    ``height_m`` above the local origin (m, None if unknown)."""
 
     t_us: int
     link_healthy: bool
@@ -77,6 +89,7 @@ class Observation:
     solver_failures: int
     stop_requested: bool = False
     engaged: bool = True  # the GCS's start/stop command (MAV_CMD_USER_1 to the companion)
+    height_m: float | None = None
 
 
 class Supervisor:
@@ -98,6 +111,7 @@ class Supervisor:
         self._offboard_asked = False
         self._stop_then_wait = False
         self._servo_ok_us: int | None = None  # last tick spent servoing (not holding)
+        self._search_top_us: int | None = None  # when the search climb reached its height
         self.transitions: list[tuple[int, State, State, str]] = []
         self.on_transition = None  # callable(old, new, reason), e.g. STATUSTEXT to the GCS
 
@@ -213,6 +227,15 @@ class Supervisor:
             # still say OFFBOARD although the failsafe has long switched the vehicle to hold.
             if obs.mode == FlightMode.OFFBOARD and self._offboard_asked:
                 self._lost_since_us = None
+                if cfg.search_climb_m_s > 0 and not self._have_target(obs):
+                    self._search_top_us = None
+                    self._go(
+                        t,
+                        State.SEARCHING,
+                        f"OFFBOARD active, target not in view: climbing to "
+                        f"{cfg.search_height_m} m to look for it",
+                    )
+                    return self._search(obs)
                 self._go(t, State.SERVOING, "OFFBOARD active")
                 return Action.SERVO if self._have_target(obs) else Action.STREAM_HOLD
             if self._in_state_s(t) >= cfg.prime_s and not self._pending:
@@ -224,6 +247,9 @@ class Supervisor:
                 self.exit_code = 1
                 return Action.STOP_STREAMING
             return Action.STREAM_HOLD
+
+        if s == State.SEARCHING:
+            return self._search(obs)
 
         if s in (State.SERVOING, State.TARGET_LOST, State.SOLVER_HOLD, State.CONVERGED):
             return self._servo(obs)
@@ -277,6 +303,34 @@ class Supervisor:
     def _have_target(self, obs: Observation) -> bool:
         return obs.feature_age_s is not None and obs.feature_age_s <= self.cfg.t_lost_s
 
+    def _abort(self, t: int, why: str) -> Action:
+        action = Action.LAND if self.cfg.abort_action == "land" else Action.HAND_BACK
+        self._final_done = False
+        self._go(t, State.ABORTING, f"{why}: {action.value}")
+        self._pending = True
+        return action
+
+    def _search(self, obs: Observation) -> Action:
+        """Climb until the target is seen; hold at the search height for t_abort_s, then
+        abort (also when the climb takes longer than it should: a height that never comes)."""
+        t, cfg = obs.t_us, self.cfg
+        if self._have_target(obs):
+            self._go(t, State.SERVOING, f"target in view at {obs.height_m or 0.0:.2f} m: servoing")
+            return Action.SERVO
+        climb_s = cfg.search_height_m / cfg.search_climb_m_s
+        if self._in_state_s(t) >= climb_s + cfg.t_abort_s:
+            return self._abort(t, f"target not found in {self._in_state_s(t):.1f} s of search")
+        below = obs.height_m is not None and obs.height_m < cfg.search_height_m - SEARCH_TOL_M
+        if below:
+            return Action.SEARCH
+        if self._search_top_us is None:
+            self._search_top_us = t
+        if (t - self._search_top_us) / 1e6 >= cfg.t_abort_s:
+            return self._abort(
+                t, f"target not seen at {cfg.search_height_m} m for {cfg.t_abort_s} s"
+            )
+        return Action.STREAM_HOLD
+
     def _servo(self, obs: Observation) -> Action:
         t, cfg, s = obs.t_us, self.cfg, self.state
         if s == State.SERVOING or self._servo_ok_us is None:
@@ -289,21 +343,13 @@ class Supervisor:
                 self._converged_since_us = None
                 self._go(t, State.TARGET_LOST, "target lost: holding")
             elif stalled or (t - (self._lost_since_us or t)) / 1e6 >= cfg.t_abort_s:
-                action = Action.LAND if cfg.abort_action == "land" else Action.HAND_BACK
-                self._final_done = False
-                self._go(t, State.ABORTING, f"target lost for {cfg.t_abort_s} s: {action.value}")
-                self._pending = True
-                return action
+                return self._abort(t, f"target lost for {cfg.t_abort_s} s")
             return Action.STREAM_HOLD
         if obs.solver_failures > cfg.max_solver_failures:
             self._converged_since_us = None
             self._go(t, State.SOLVER_HOLD, f"{obs.solver_failures} solver failures: holding")
             if stalled:
-                action = Action.LAND if cfg.abort_action == "land" else Action.HAND_BACK
-                self._final_done = False
-                self._go(t, State.ABORTING, f"no good solve for {cfg.t_abort_s} s: {action.value}")
-                self._pending = True
-                return action
+                return self._abort(t, f"no good solve for {cfg.t_abort_s} s")
             return Action.STREAM_HOLD
         if s in (State.TARGET_LOST, State.SOLVER_HOLD):
             self._go(

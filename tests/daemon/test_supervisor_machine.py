@@ -213,3 +213,57 @@ def test_auto_profile_disengaged_never_arms():
     d.obs = replace(d.obs, engaged=False)
     d.tick(10)
     assert Action.ARM not in d.actions
+
+
+def engage_without_target(cfg: SupervisorConfig, height_m: float | None) -> Driver:
+    """A vehicle hovering at ``height_m`` with the target out of view; the servo engages."""
+    d = Driver(cfg)
+    d.tick(2, armed=True, in_air=True, height_m=height_m)
+    assert d.sup.state == State.PRIMING
+    d.tick(15)
+    return d
+
+
+SEARCH = SupervisorConfig(auto=True, search_climb_m_s=0.5, takeoff_altitude_m=3.0, t_abort_s=2.0)
+
+
+def test_engaged_without_the_target_climbs_and_servos_once_it_is_seen():
+    d = engage_without_target(SEARCH, 1.5)
+    assert d.tick(mode=FlightMode.OFFBOARD) == Action.SEARCH
+    assert d.sup.state == State.SEARCHING
+    # Still below the search height long after t_abort: climbing, not aborting.
+    assert {d.tick(height_m=1.5 + 0.05 * i) for i in range(25)} == {Action.SEARCH}
+    assert d.tick(height_m=2.8, feature_age_s=0.05) == Action.SERVO
+    assert d.sup.state == State.SERVOING
+    # Lost again mid-servo: the specified hold, not another climb.
+    assert d.tick(3, feature_age_s=0.9) == Action.STREAM_HOLD
+    assert d.sup.state == State.TARGET_LOST
+
+
+def test_search_holds_at_its_height_then_aborts_after_t_abort():
+    d = engage_without_target(SEARCH, 1.5)
+    d.tick(mode=FlightMode.OFFBOARD)
+    d.tick(5)
+    actions = [d.tick(height_m=2.97) for _ in range(25)]  # within SEARCH_TOL_M of 3 m
+    assert actions[0] == Action.STREAM_HOLD
+    assert Action.HAND_BACK in actions
+    assert (actions.index(Action.HAND_BACK) + 1) * TICK_US / 1e6 == pytest.approx(2.0, abs=0.15)
+    assert d.sup.state == State.ABORTING
+
+
+def test_search_without_a_height_holds_and_a_climb_that_never_arrives_aborts():
+    d = engage_without_target(SEARCH, None)
+    assert d.tick(mode=FlightMode.OFFBOARD) == Action.STREAM_HOLD  # no height: no climb
+    assert d.sup.state == State.SEARCHING
+    d = engage_without_target(SEARCH, 1.0)
+    d.tick(mode=FlightMode.OFFBOARD)
+    # Stuck at 1 m: the climb should take 6 s (3 m at 0.5 m/s), + t_abort = 8 s, then abort.
+    actions = [d.tick() for _ in range(90)]
+    assert Action.HAND_BACK in actions and d.sup.state == State.ABORTING
+    assert (actions.index(Action.HAND_BACK) + 2) * TICK_US / 1e6 == pytest.approx(8.0, abs=0.15)
+
+
+def test_without_search_an_engagement_without_the_target_holds_where_it_is():
+    d = engage_without_target(SupervisorConfig(auto=True), 1.5)
+    assert d.tick(mode=FlightMode.OFFBOARD) == Action.STREAM_HOLD
+    assert d.tick() == Action.STREAM_HOLD and d.sup.state == State.TARGET_LOST
