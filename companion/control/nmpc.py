@@ -758,19 +758,26 @@ class RobustNMPC:
         self._ro_buf.set_res(1, memoryview(self._ro_u))
         if self._ro_e.size:
             self._ro_buf.set_res(2, memoryview(self._ro_e))
-        self._f_in = (np.zeros(NX), np.zeros(NU))
-        self._f_out = np.zeros(NX)
-        self._f_buf, self._f_trigger = self.problem.F.buffer()
-        self._f_buf.set_arg(0, memoryview(self._f_in[0]))
-        self._f_buf.set_arg(1, memoryview(self._f_in[1]))
-        self._f_buf.set_res(0, memoryview(self._f_out))
         self._xi = self.layout.x_flat
         self._ui = self.layout.u_flat
         self._shift_maps_cache = self._shift_maps()
         self._xn = self.layout.x_index(n)
+        self._u_last = self.layout.u_index(n - 1)
         self._eps2 = float(design.eps) ** 2
         self._P = np.ascontiguousarray(design.P, dtype=float)
-        self._u_last = self.layout.u_index(n - 1)
+        shift = self._shift_function()
+        if cfg.jit and cfg.method != "opti_ipopt":
+            lib = generated_solver_library([shift], shift.name(), cfg.cache_dir)
+            if lib is not None:
+                shift = ca.external(shift.name(), str(lib))
+        lay = self.layout
+        self._shift_in = (np.zeros(lay.nw), np.zeros(lay.nw), np.zeros(lay.ng))
+        self._shift_buf, self._shift_trigger = shift.buffer()
+        guess = self.backend.args
+        for i, arr in enumerate(self._shift_in):
+            self._shift_buf.set_arg(i, memoryview(arr))
+        for i, key in enumerate(("x0", "lam_x0", "lam_g0")):
+            self._shift_buf.set_res(i, memoryview(guess[key]))
         self._mid_w, self._half_w = _box(self.problem.lbw, self.problem.ubw)
         self._mid_g, self._half_g = _box(self.problem.lbg, self.problem.ubg)
         self._scratch_w = np.empty_like(self._mid_w)
@@ -888,22 +895,45 @@ class RobustNMPC:
         map_g[: (n - 1) * sg] = np.arange(sg, n * sg)
         return map_w, map_g
 
+    def _shift_function(self) -> ca.Function:
+        """(w, lam_x, lam_g) one stage on, as one CasADi function: the previous solution and
+        multipliers shifted (``_shift_maps``), x_N <- F(x_N, u_{N-1}), the terminal slack
+        reset (:meth:`_set_terminal_slack`). Compiled with the solver when it is: the same
+        in numpy cost 13 us a solve."""
+        lay = self.layout
+        map_w, map_g = self._shift_maps_cache
+        w = ca.SX.sym("w", lay.nw)
+        lam_x = ca.SX.sym("lam_x", lay.nw)
+        lam_g = ca.SX.sym("lam_g", lay.ng)
+        x_n = self.problem.F(
+            w[self._xn.start : self._xn.stop], w[self._u_last.start : self._u_last.stop]
+        )
+        rows = [w[int(i)] for i in map_w]
+        for i in range(NX):
+            rows[self._xn.start + i] = x_n[i]
+        if lay.has_slack:
+            e = x_n - self.x_ref
+            sigma = ca.fmax(0, ca.bilin(ca.DM(self._P), e, e) - self._eps2)
+            rows[lay.slack_index] = sigma
+            if lay.carry:
+                rows[-1] = sigma
+        return ca.Function(
+            f"nmpc_shift_n{lay.n}",
+            [w, lam_x, lam_g],
+            [ca.vertcat(*rows), lam_x[map_w.tolist()], lam_g[map_g.tolist()]],
+        )
+
     def _shift_warm_start(self, steps: int) -> None:
         """Shift the previous solution and multipliers ``steps`` stages earlier."""
         a, r = self.backend.args, self._warm_src.res
-        map_w, map_g = self._shift_maps_cache
-        w, lam_x, lam_g = r["x"], r["lam_x"], r["lam_g"]
-        for _ in range(steps):
-            self._f_in[0][:] = w[self._xn]
-            self._f_in[1][:] = w[self._u_last]
-            self._f_trigger()
-            w = w[map_w]
-            w[self._xn] = self._f_out
-            lam_x, lam_g = lam_x[map_w], lam_g[map_g]
-        self._set_terminal_slack(w)
-        a["x0"][:] = w
-        a["lam_x0"][:] = lam_x
-        a["lam_g0"][:] = lam_g
+        for key, arr in zip(("x", "lam_x", "lam_g"), self._shift_in, strict=True):
+            arr[:] = r[key]
+        # The outputs are the primary's guess buffers (x0, lam_x0, lam_g0) themselves.
+        for k in range(steps):
+            if k:
+                for key, arr in zip(("x0", "lam_x0", "lam_g0"), self._shift_in, strict=True):
+                    arr[:] = a[key]
+            self._shift_trigger()
 
     def _cold_start(self, x: np.ndarray) -> None:
         xs, us = self._rollout_feedback(x)

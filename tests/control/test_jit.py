@@ -15,7 +15,8 @@ def test_compiled_library_is_cached(paper_config, design, tmp_path) -> None:
     cfg = with_solver(paper_config, cache_dir=str(tmp_path))
     a = RobustNMPC(cfg, design)
     libs = sorted(tmp_path.glob("*.so"))
-    assert a.compiled and len(libs) == 3  # the solver, its backup and the IPOPT rescue
+    # The solver, its backup, the IPOPT rescue and the warm-start shift.
+    assert a.compiled and len(libs) == 4
     mtimes = [p.stat().st_mtime_ns for p in libs]
     b = RobustNMPC(cfg, design)
     assert b.compiled and sorted(tmp_path.glob("*.so")) == libs

@@ -153,6 +153,25 @@ def test_warm_start_is_the_shifted_previous_solution(paper_nmpc) -> None:
     # x_0 is the parameter (the next measurement sets it); x_1.. are the shifted plan.
     np.testing.assert_allclose(xs[1:-1], first.x_pred[2:])
     np.testing.assert_allclose(us[:-1], first.u_pred[1:])
+    # x_N is the model's step from the old x_N under the last input; the slack is reset to it.
+    lay, d = paper_nmpc.layout, paper_nmpc.design
+    x_n = np.asarray(paper_nmpc.problem.F(first.x_pred[-1], first.u_pred[-1])).ravel()
+    np.testing.assert_allclose(xs[-1], x_n, atol=1e-12)
+    assert lay.has_slack
+    e = x_n - X_REF
+    assert a["x0"][lay.slack_index] == pytest.approx(max(0.0, e @ d.P @ e - d.eps**2), abs=1e-12)
+    # The multipliers move with their stages; two steps are two shifts.
+    map_w, map_g = paper_nmpc._shift_maps_cache
+    res = paper_nmpc._warm_src.res
+    np.testing.assert_allclose(a["lam_g0"], res["lam_g"][map_g])
+    np.testing.assert_allclose(a["lam_x0"], res["lam_x"][map_w])
+    once = a["x0"].copy()
+    paper_nmpc._shift_warm_start(2)
+    twice = a["x0"].copy()
+    res["x"][:], saved = once, res["x"].copy()
+    paper_nmpc._shift_warm_start(1)
+    np.testing.assert_allclose(a["x0"], twice, atol=1e-12)
+    res["x"][:] = saved
 
     # Over a closed loop, warm starts need fewer iterations than cold starts, same inputs.
     def cold(x, t):
