@@ -95,9 +95,11 @@ control:
     r_diag: [50, 50, 50, 50]
   bounds:                         # the paper's xmax and umax (0.3 read as the yaw-rate bound)
     s_max: [1.0, 1.0, 4.0, 3.14]
-    # 0.05 below the paper's 0.5: the SITL's attitude loop lags (about 0.1 s) where the model's
-    # acceleration is instant; the flight is judged against 0.5 in the truth log.
-    v_max: [0.45, 0.45, 0.45]
+    # Below the paper's 0.5: the SITL's attitude loop lags (about 0.1 s) where the model's
+    # acceleration is instant; the flight is judged against 0.5 in the truth log. Vertically
+    # 0.07: braking a 2 m/s^2 descent through the thrust's ~0.02 s lag overshoots by 0.04 m/s,
+    # and with 0.45 one flight of 218 crossed 0.5 by 0.005 (campaign, seed 1).
+    v_max: [0.45, 0.45, 0.43]
     h_max: [2.0, 2.0, 2.0]
     yaw_rate_max: 0.3
   terminal:
