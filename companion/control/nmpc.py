@@ -483,6 +483,19 @@ def _buffers(problem: _Problem) -> tuple[dict[str, np.ndarray], dict[str, np.nda
     return args, res
 
 
+def _bound(
+    fn: ca.Function, args: dict[str, np.ndarray], res: dict[str, np.ndarray]
+) -> tuple[Any, Any]:
+    """``fn``'s call buffer bound by name to the arrays of ``args`` and ``res``, and its
+    trigger: a call then costs about 1 us and allocates nothing."""
+    buf, trigger = fn.buffer()
+    for i, key in enumerate(fn.name_in()):
+        buf.set_arg(i, memoryview(args[key]))
+    for i, key in enumerate(fn.name_out()):
+        buf.set_res(i, memoryview(res[key]))
+    return buf, trigger
+
+
 class _NlpsolBackend:
     """An nlpsol Function called through ``Function.buffer`` (about 1 us of call overhead)."""
 
@@ -500,11 +513,7 @@ class _NlpsolBackend:
                 self.compiled = True
         self.solver = solver
         self.args, self.res = _buffers(problem)
-        self.buf, self.trigger = solver.buffer()
-        for i, key in enumerate(solver.name_in()):
-            self.buf.set_arg(i, memoryview(self.args[key]))
-        for i, key in enumerate(solver.name_out()):
-            self.buf.set_res(i, memoryview(self.res[key]))
+        self.buf, self.trigger = _bound(solver, self.args, self.res)
 
     def run(self) -> tuple[bool, str, int]:
         self.trigger()
@@ -585,11 +594,7 @@ class _GeneratedBackend:
         self.label = f"{plugin}/{cfg.qpsol}"
         self.compiled = True
         self.args, self.res = _buffers(problem)
-        self.buf, self.trigger = self.solver.buffer()
-        for i, key in enumerate(self.solver.name_in()):
-            self.buf.set_arg(i, memoryview(self.args[key]))
-        for i, key in enumerate(self.solver.name_out()):
-            self.buf.set_res(i, memoryview(self.res[key]))
+        self.buf, self.trigger = _bound(self.solver, self.args, self.res)
         self._pr_inf, self._du_inf = np.zeros(1), np.zeros(1)
         self.kbuf, self.ktrigger = self.kkt.buffer()
         r, a = self.res, self.args
