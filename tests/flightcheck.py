@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 # The bound on every true velocity is the paper's 0.5 m/s, exactly: the companion flies a
-# 0.45 m/s bound in coordinates where the attitude loop's lag is settled
+# 0.45 m/s bound (0.43 vertically) in coordinates where the attitude loop's lag is settled
 # (companion.servo.predict_settled). Tests of faults that leave the vehicle uncommanded (a
 # cut link) pass a tolerance of their own.
 V_TOL = 0.0
