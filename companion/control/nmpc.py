@@ -378,15 +378,17 @@ def _nlpsol_options(cfg: SolverConfig, structure: dict[str, Any]) -> tuple[str, 
             # p99), 20 at N = 10 and 20 (N = 20 p99 5 ms, not 13 ms with 100).
             # min_lam: a multiplier below 1e-10 counts as inactive, so qrqp no longer cycles
             # on degenerate active sets after a warm start (the stalls of 3.5-6.5 ms went);
-            # tolerances 1e-7 (default 1e-8): p99 0.88 -> 0.56 ms at N = 4, same solutions.
+            # tolerances 1e-6 (default 1e-8; the SQP's own tol stays 1e-8): p99 0.88 -> 0.56
+            # ms at N = 4 with 1e-7, 1.05 -> 0.51 ms with 1e-6 in one run (QPs that chased
+            # 1e-7 for 50 active-set changes mid-descent), same solutions.
             qp_opts |= {
                 "print_iter": False,
                 "print_header": False,
                 "print_info": False,
                 "max_iter": cfg.qp_max_iter or max(20, 200 // structure["N"]),
                 "min_lam": 1e-10,
-                "dual_inf_tol": 1e-7,
-                "constr_viol_tol": 1e-7,
+                "dual_inf_tol": 1e-6,
+                "constr_viol_tol": 1e-6,
             }
         elif cfg.qpsol == "osqp":
             qp_opts |= {"osqp": {"verbose": False}}
