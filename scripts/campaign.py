@@ -58,6 +58,8 @@ POSE_TOL_M = 0.10
 HOLD_MODE = 50593792  # PX4 AUTO_LOITER custom_mode
 OFFBOARD_MODE = 393216
 HANDING_BACK = ("finishing", "aborting", "stopping", "done")
+# A resumed or restarted companion: servoing again, or searching for a target its fault hid.
+RESUMED = frozenset({"servoing", "searching"})
 FAULT_KINDS = ("target_hidden", "link_cut", "companion_killed", "gcs_takeover")
 FAULT_PROBABILITY = {
     "target_hidden": 0.25,
@@ -438,17 +440,14 @@ def _fault_handled(
         if "link_lost" not in seq:
             return False
         after = seq[seq.index("link_lost") + 1 :]
-        # Resumed: servoing again, or searching for a target the failsafe's drift hid.
-        return (
-            bool(after) and after[0] == "priming" and bool({"servoing", "searching"} & set(after))
-        )
+        return bool(after) and after[0] == "priming" and bool(RESUMED & set(after))
     if fault == "companion_killed":
         if kill_t is None or len(runs) < 2:
             return False
         t, mode = truth["t"], truth["custom_mode"]
         # kill_t is the killed run's last flushed tick, up to ~1 s (10 rows) before the kill
         held = bool(np.any((t > kill_t) & (t < kill_t + 5.0) & (mode == HOLD_MODE)))
-        return held and bool({"servoing", "searching"} & set(runs[-1]))
+        return held and bool(RESUMED & set(runs[-1]))
     if fault == "gcs_takeover":
         if "pilot_took_over" not in seq:
             return False

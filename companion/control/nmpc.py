@@ -568,11 +568,11 @@ class _GeneratedBackend:
             solver = ca.nlpsol(name, plugin, problem.nlp, opts | {"calc_lam_p": False})
         nlp = problem.nlp
         w, p = nlp["x"], nlp["p"]
-        ng = nlp["g"].shape[0]
-        lbx, ubx = ca.SX.sym("lbx", w.shape[0]), ca.SX.sym("ubx", w.shape[0])
-        lbg, ubg = ca.SX.sym("lbg", ng), ca.SX.sym("ubg", ng)
-        lam_x, lam_g = ca.SX.sym("lam_x", w.shape[0]), ca.SX.sym("lam_g", ng)
         g = nlp["g"]
+        nw, ng = w.shape[0], g.shape[0]
+        lbx, ubx = ca.SX.sym("lbx", nw), ca.SX.sym("ubx", nw)
+        lbg, ubg = ca.SX.sym("lbg", ng), ca.SX.sym("ubg", ng)
+        lam_x, lam_g = ca.SX.sym("lam_x", nw), ca.SX.sym("lam_g", ng)
         grad = ca.gradient(nlp["f"] + ca.dot(lam_g, g), w) + lam_x
         viol = ca.vertcat(lbx - w, w - ubx, lbg - g, g - ubg, 0)
         kkt = ca.Function(
@@ -772,6 +772,13 @@ class RobustNMPC:
         self._u_last = self.layout.u_index(n - 1)
         self._eps2 = float(design.eps) ** 2
         self._P = np.ascontiguousarray(design.P, dtype=float)
+        # The terminal slack a guess needs, max(0, |x_N - xr|_P^2 - eps^2): one rule for the
+        # cold start (numpy) and the compiled shift.
+        xn = ca.SX.sym("x_n", NX)
+        e = xn - self.x_ref
+        self._sigma = ca.Function(
+            "sigma", [xn], [ca.fmax(0, ca.bilin(ca.DM(self._P), e, e) - self._eps2)]
+        )
         shift = self._shift_function()
         if cfg.jit and cfg.method != "opti_ipopt":
             lib = generated_solver_library([shift], shift.name(), cfg.cache_dir)
@@ -869,8 +876,7 @@ class RobustNMPC:
         that its x_N satisfies, so a guess is feasible in the terminal row."""
         lay = self.layout
         if lay.has_slack:
-            sigma = self._terminal_value(w[self._xn]) - self._eps2
-            w[lay.slack_index] = max(0.0, sigma)
+            w[lay.slack_index] = float(self._sigma(w[self._xn]))
             if lay.carry:
                 w[-1] = w[lay.slack_index]
 
@@ -919,8 +925,7 @@ class RobustNMPC:
         for i in range(NX):
             rows[self._xn.start + i] = x_n[i]
         if lay.has_slack:
-            e = x_n - self.x_ref
-            sigma = ca.fmax(0, ca.bilin(ca.DM(self._P), e, e) - self._eps2)
+            sigma = self._sigma(x_n)
             rows[lay.slack_index] = sigma
             if lay.carry:
                 rows[-1] = sigma
