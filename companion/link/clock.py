@@ -10,6 +10,7 @@ upper envelope of the lower bounds (the least delayed message), kept below the u
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections import deque
 
@@ -21,6 +22,18 @@ MIN_SPAN_S = 0.05  # below this local span the fitted rate is noise: assume real
 # is harmless, too rarely trips the autopilot's offboard-loss failsafe.
 PACING_RATE_UNKNOWN = 10.0
 RATE_LIMITS = (0.05, 100.0)  # pacing never trusts a rate outside this (a stalled or wild fit)
+
+
+def _line(x: np.ndarray, y: np.ndarray) -> tuple[float, float] | None:
+    """Least-squares line ``y = k x + b`` as (k, b); None if x does not vary. Closed form:
+    np.polyfit's SVD cost ten times more on a few hundred samples."""
+    mx, my = float(x.sum()) / x.size, float(y.sum()) / y.size  # ndarray.mean costs 10 us
+    dx = x - mx
+    sxx = float(dx @ dx)
+    if sxx <= 0.0:
+        return None
+    k = float(dx @ y) / sxx  # sum(dx) = 0: dx . (y - my) = dx . y
+    return k, my - k * mx
 
 
 class AutopilotClock:
@@ -81,32 +94,40 @@ class AutopilotClock:
         if self._newest is None or sample[1] >= self._newest[1]:
             self._newest = sample
         self._prune(local_s)
+        # Refit here, as telemetry arrives, not lazily in estimate(): the first estimate
+        # after a refit was due used to pay for it, and that estimate was often the control
+        # tick's own (0.3 ms of fit, up to 0.9 ms after idling, on the frame's latency).
         if self._fit is None or local_s - self._fit_at >= self.refit_s:
-            self._fit = None
+            self._fit = self._solve()
+            self._fit_at = local_s
 
     def add_timesync(self, sent_s: float, received_s: float, ap_us: float) -> None:
         """Our TIMESYNC sent at ``sent_s`` came back at ``received_s`` stamped ``ap_us``."""
         if received_s < sent_s:
             raise ValueError("TIMESYNC reply received before its request was sent")
-        self.add_stamp(received_s, ap_us)
+        self._check_reboot(received_s, ap_us)  # before the bound, which a restart would clear
         self._upper.append((float(sent_s), float(ap_us)))
+        self.add_stamp(received_s, ap_us)
 
     def _solve(self) -> tuple[float, float] | None:
-        if not self._lower:
+        n = len(self._lower)
+        if not n:
             return None
-        lo = np.array(self._lower)
+        # fromiter over the flattened pairs: np.array on a deque of tuples costs 5x more.
+        lo = np.fromiter(itertools.chain.from_iterable(self._lower), float, 2 * n).reshape(n, 2)
         t_ref = lo[-1, 0]
         dt, a = lo[:, 0] - t_ref, lo[:, 1]
         slope = 1e6  # us per local s: real time until the samples span enough
         if self._rate_known(dt):
-            fit = np.polyfit(dt, a, 1)
-            resid = a - np.polyval(fit, dt)
-            # Refit on the less delayed half: delays only ever make stamps look late.
-            keep = resid >= np.median(resid)
-            if keep.sum() >= 2 and np.ptp(dt[keep]) >= MIN_SPAN_S / 2:
-                fit = np.polyfit(dt[keep], a[keep], 1)
-            if fit[0] > 0:
-                slope = float(fit[0])
+            fit = _line(dt, a)
+            if fit is not None:
+                resid = a - (fit[0] * dt + fit[1])
+                # Refit on the less delayed half: delays only ever make stamps look late.
+                keep = resid >= np.median(resid)
+                if keep.sum() >= 2 and np.ptp(dt[keep]) >= MIN_SPAN_S / 2:
+                    fit = _line(dt[keep], a[keep]) or fit
+                if fit[0] > 0:
+                    slope = fit[0]
         recent = dt >= dt[-1] - self.offset_window_s
         c = float(np.max(a[recent] - slope * dt[recent]))
         if self._upper:

@@ -222,6 +222,22 @@ def test_clock_defaults_timesync_bounds_and_reboot():
     assert clock.estimate(12.0) == 5_000
 
 
+def test_clock_refits_as_stamps_arrive_not_when_read():
+    clock = AutopilotClock(refit_s=0.05)
+    for k in range(100):  # 1 s at 100 Hz, real time
+        clock.add_stamp(10.0 + k * 0.01, 1e6 + k * 10_000)
+    fit = clock._fit
+    assert fit is not None and fit[0] == pytest.approx(1.0)
+    for _ in range(3):  # reads, however many and however late, never refit (the tick's path)
+        clock.estimate(12.0)
+    assert clock._fit is fit
+    # The autopilot's clock now runs twice as fast: once the 3 s window holds only the new
+    # stamps, the fit made as they arrived has that rate.
+    for k in range(1, 400):
+        clock.add_stamp(10.99 + k * 0.01, 1.99e6 + k * 20_000)
+    assert clock._fit is not fit and clock.rate == pytest.approx(2.0, rel=1e-3)
+
+
 def test_clock_never_estimates_below_a_stamp_already_received():
     clock = AutopilotClock(refit_s=10.0)  # a stale fit
     for k in range(20):
