@@ -29,8 +29,15 @@ def displacement_ned(
     the newest sample its velocity is held, before the oldest the oldest's."""
     if t1_us <= t0_us or not samples:
         return np.zeros(3)
-    t = np.array([s[0] for s in samples], dtype=float)
-    v = np.array([s[1] for s in samples], dtype=float)
+    # Only the samples from the last one at or before t0 on matter: a few of the hundreds
+    # kept (converting them all cost 0.1 ms a tick, on the latency's path).
+    tail = []
+    for sample in reversed(samples):
+        tail.append(sample)
+        if sample[0] <= t0_us:
+            break
+    t = np.array([s[0] for s in reversed(tail)], dtype=float)
+    v = np.array([s[1] for s in reversed(tail)], dtype=float)
     inner = (t > t0_us) & (t < t1_us)
     knots = np.concatenate([[t0_us], t[inner], [t1_us]])
     vel = np.column_stack([np.interp(knots, t, v[:, i]) for i in range(3)])

@@ -43,6 +43,11 @@ def ibvs_rhs_terms(x: Sequence[Any], u: Sequence[Any], z_star: float) -> list[An
 
 def f_numpy(x: np.ndarray, u: np.ndarray, z_star: float) -> np.ndarray:
     """f(x, u) on numpy: ``x`` (7,) or (7, n), ``u`` (4,) or (4, n); returns the same shape as x."""
+    x, u = np.asarray(x), np.asarray(u)
+    if x.ndim == 1 and u.ndim == 1:
+        # One state: on Python floats, 2 us against 15 for broadcasting numpy scalars (the
+        # servo's prediction runs the RK4 on it every tick, on the latency's path).
+        return np.array(ibvs_rhs_terms(x.tolist(), u.tolist(), z_star))
     return np.stack(np.broadcast_arrays(*ibvs_rhs_terms(x, u, z_star)))
 
 
