@@ -67,6 +67,7 @@ control:                        # the paper's experiment tuning (SPEC.md section
   solver:
     method: sqpmethod
     qpsol: qpoases
+    shift_tail: local_law       # the warm start ends with K (x_N - xr), not the last input
     jit: true                   # needs gcc on the companion computer; else interpreted
   visibility:
     enabled: true               # keep the target in the real image (camera:, target: above)

@@ -109,6 +109,7 @@ control:
   solver:
     method: sqpmethod             # exact-Hessian SQP, compiled; `ipopt` = the reference
     qpsol: qpoases                # qrqp is faster without visibility but fails with it
+    shift_tail: local_law         # the warm start ends with K (x_N - xr), not the last input
     jit: true
     max_iter: 15                  # bounded SQP iterations: a late solve is worse than a rougher one
   visibility:                     # keep the target in the *real* image (camera:, target: above)

@@ -88,8 +88,11 @@ class SolverConfig:
     compiler it falls back to the interpreted path with a logged warning. With ``jit`` and
     ``generate_solver``, sqpmethod with qrqp is generated whole as C (the SQP loop and the QP
     solver too, not only the problem's functions: same iterates, less time per solve); other
-    plugins compile only the functions. ``options`` are
-    passed to the CasADi plugin as they are (they override the tuned defaults).
+    plugins compile only the functions. ``shift_tail``: how the warm start (the last plan
+    shifted one stage) fills its new last stage: ``hold`` repeats the last input,
+    ``local_law`` applies ``K (x_N - xr)`` saturated to U, the candidate of Theorem 1's proof.
+    ``options`` are passed to the CasADi plugin as they are (they override the tuned
+    defaults).
     """
 
     method: Literal["sqpmethod", "ipopt", "opti_ipopt", "fatrop"] = "sqpmethod"
@@ -104,6 +107,9 @@ class SolverConfig:
         default=None, metadata=check(lambda v: v is None or v > 0, "must be > 0 or null")
     )
     tol: float = field(default=1.0e-8, metadata=positive())
+    # hold: with qrqp on the paper's problem local_law made p99 worse (0.49 -> 1.09 ms at
+    # N = 4: its QPs then needed more active-set changes); the profiles (qpOASES) use it.
+    shift_tail: Literal["hold", "local_law"] = "hold"
     cache_dir: str = "~/.cache/ibvs-companion/jit"
     options: dict[str, Any] = field(default_factory=dict)
 

@@ -345,7 +345,7 @@ class _Problem:
         xk = x_in
         cols_x, cols_u, cols_e = [xk], [], []
         for _ in range(n):
-            uk = ca.fmin(ca.fmax(ca.mtimes(design.K, xk - x_ref), -u_max), u_max)
+            uk = local_law(design.K, xk, x_ref, u_max)
             if soft:
                 cols_e.append(ca.fmax(0, ca.mmax(V(xk, uk))))
             xk = F(xk, uk)
@@ -439,6 +439,11 @@ def _nlpsol_options(cfg: SolverConfig, structure: dict[str, Any]) -> tuple[str, 
         }
         return "fatrop", opts | cfg.options
     raise ValueError(f"no nlpsol options for method {cfg.method!r}")
+
+
+def local_law(K: np.ndarray, x: Any, x_ref: np.ndarray, u_max: np.ndarray) -> Any:
+    """``K (x - xr)`` saturated to U on CasADi symbols (the rollout and the shift's new stage)."""
+    return ca.fmin(ca.fmax(ca.mtimes(K, x - x_ref), -u_max), u_max)
 
 
 @contextlib.contextmanager
@@ -910,18 +915,23 @@ class RobustNMPC:
 
     def _shift_function(self) -> ca.Function:
         """(w, lam_x, lam_g) one stage on, as one CasADi function: the previous solution and
-        multipliers shifted (``_shift_maps``), x_N <- F(x_N, u_{N-1}), the terminal slack
-        reset (:meth:`_set_terminal_slack`). Compiled with the solver when it is: the same
-        in numpy cost 13 us a solve."""
+        multipliers shifted (``_shift_maps``), the new last stage's input held (``shift_tail``
+        ``hold``) or the local law at the old x_N (``local_law``), x_N <- F(x_N, u_{N-1}), the
+        terminal slack reset (:meth:`_set_terminal_slack`). Compiled with the solver when it
+        is: the same in numpy cost 13 us a solve."""
         lay = self.layout
         map_w, map_g = self._shift_maps_cache
         w = ca.SX.sym("w", lay.nw)
         lam_x = ca.SX.sym("lam_x", lay.nw)
         lam_g = ca.SX.sym("lam_g", lay.ng)
-        x_n = self.problem.F(
-            w[self._xn.start : self._xn.stop], w[self._u_last.start : self._u_last.stop]
-        )
+        x_old = w[self._xn.start : self._xn.stop]
+        u_n = w[self._u_last.start : self._u_last.stop]
         rows = [w[int(i)] for i in map_w]
+        if self.config.solver.shift_tail == "local_law":
+            u_n = local_law(self.design.K, x_old, self.x_ref, self.u_max)
+            for i in range(NU):
+                rows[self._u_last.start + i] = u_n[i]
+        x_n = self.problem.F(x_old, u_n)
         for i in range(NX):
             rows[self._xn.start + i] = x_n[i]
         if lay.has_slack:

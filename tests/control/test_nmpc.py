@@ -144,18 +144,22 @@ def test_dual_mode_off_solves_inside_omega(paper_config, design) -> None:
     assert res.status == SolveStatus.SOLVED and res.in_terminal_set and res.hard_terminal_ok
 
 
-def test_warm_start_is_the_shifted_previous_solution(paper_nmpc) -> None:
-    paper_nmpc.reset()
+@pytest.mark.parametrize("tail", ["hold", "local_law"])
+def test_warm_start_is_the_shifted_previous_solution(paper_config, design, tail) -> None:
+    paper_nmpc = RobustNMPC(with_solver(paper_config, shift_tail=tail), design)
     first = paper_nmpc.solve(S0, t_s=0.0)
     paper_nmpc._shift_warm_start(1)
     a = paper_nmpc.backend.args
     xs, us = paper_nmpc._unpack(a["x0"], a["p"])
     # x_0 is the parameter (the next measurement sets it); x_1.. are the shifted plan.
     np.testing.assert_allclose(xs[1:-1], first.x_pred[2:])
-    np.testing.assert_allclose(us[:-1], first.u_pred[1:])
-    # x_N is the model's step from the old x_N under the last input; the slack is reset to it.
+    np.testing.assert_allclose(us[:-2], first.u_pred[1:-1])
+    # The new last input: the old one held, or the local law at the old x_N (Theorem 1's
+    # candidate); x_N is the model's step from the old x_N under it; the slack is reset to it.
     lay, d = paper_nmpc.layout, paper_nmpc.design
-    x_n = np.asarray(paper_nmpc.problem.F(first.x_pred[-1], first.u_pred[-1])).ravel()
+    u_last = first.u_pred[-1] if tail == "hold" else d.feedback(first.x_pred[-1], paper_nmpc.u_max)
+    np.testing.assert_allclose(us[-1], u_last, atol=1e-12)
+    x_n = np.asarray(paper_nmpc.problem.F(first.x_pred[-1], u_last)).ravel()
     np.testing.assert_allclose(xs[-1], x_n, atol=1e-12)
     assert lay.has_slack
     e = x_n - X_REF
