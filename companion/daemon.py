@@ -52,7 +52,13 @@ from companion.servo import (
 )
 from companion.supervisor.machine import Action, Observation, State, Supervisor
 from companion.vision.attitude import AttitudeLookupError
-from companion.vision.frame import FrameSourceError, FrameTimeoutError
+from companion.vision.frame import (
+    Frame,
+    FrameDecodeError,
+    FrameSourceError,
+    FrameTimeoutError,
+    JpegFrame,
+)
 from companion.vision.pipeline import FeatureResult, VisionPipeline
 from companion.vision.sources import make_frame_source
 from companion.workers import DaemonExecutor
@@ -62,6 +68,7 @@ SERVO_STATES = (State.SERVOING, State.CONVERGED)
 POLL_S = 0.002  # wall-clock poll of the autopilot clock between ticks
 EXIT_JOIN_S = 1.0  # wait at exit for a worker's running call (a solve or a detection: ms)
 JERK_SAMPLES = 16  # attitude samples searched for the jerk baseline (>= 20 ms at 100 Hz)
+UNDECODABLE = "undecodable"  # frames-rejected key of a frame that was not a JPEG
 
 
 def _offset_port(uri: str, n: int) -> str:
@@ -165,7 +172,10 @@ class Companion:
             log.info("building the NMPC (%s)", self.profile.control.solver.method)
             self.nmpc = await loop.run_in_executor(self._solver_pool, self._build_nmpc)
             log.info("NMPC ready (compiled: %s)", self.nmpc.compiled)
-            source = make_frame_source(self.vision_cfg, self.profile.camera, self._clock_us)
+            # Encoded frames are decoded in the vision worker, with their detection.
+            source = make_frame_source(
+                self.vision_cfg, self.profile.camera, self._clock_us, decode=False
+            )
             await self.link.connect()
             self.link.add_setpoint_listener(self._on_setpoint_sent)
             if not self.link.set_command_handler(self._on_command):
@@ -265,7 +275,15 @@ class Companion:
             if self._last_frame_number is not None and frame.number > self._last_frame_number + 1:
                 st.frames_dropped += frame.number - self._last_frame_number - 1
             self._last_frame_number = frame.number
-            result = await loop.run_in_executor(self._vision_pool, self.pipeline.process, frame)
+            try:
+                result = await loop.run_in_executor(self._vision_pool, self._features, frame)
+            except FrameDecodeError as exc:
+                log.warning("%s", exc)
+                st.rejected[UNDECODABLE] = st.rejected.get(UNDECODABLE, 0) + 1
+                continue
+            except FrameSourceError as exc:
+                log.error("frame source ended: %s", exc)
+                return
             if result.ok:
                 st.frames_valid += 1
                 self._feature = result
@@ -274,6 +292,10 @@ class Companion:
             else:
                 key = str(result.reason)
                 st.rejected[key] = st.rejected.get(key, 0) + 1
+
+    def _features(self, frame: Frame | JpegFrame) -> FeatureResult:
+        """Decode (if the source did not) and process one frame: in the vision worker."""
+        return self.pipeline.process(frame.decoded())
 
     # ------------------------------------------------------------------ control
     async def _control(self) -> int:

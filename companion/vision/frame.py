@@ -5,7 +5,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
+import cv2
 import numpy as np
+
+from companion.vision.camera import binning_of
 
 
 @dataclass(frozen=True)
@@ -23,6 +26,10 @@ class Frame:
     capture_time_us: int
     binning: int
 
+    def decoded(self) -> Frame:
+        """The frame itself (see :meth:`JpegFrame.decoded`)."""
+        return self
+
 
 class FrameSourceError(RuntimeError):
     """A frame source cannot open or has failed for good; the message names it and why."""
@@ -30,6 +37,41 @@ class FrameSourceError(RuntimeError):
 
 class FrameTimeoutError(TimeoutError):
     """No frame arrived within the source's timeout; the source stays usable."""
+
+
+class FrameDecodeError(ValueError):
+    """A received frame is not a decodable image; the source stays usable."""
+
+
+@dataclass(frozen=True)
+class JpegFrame:
+    """A frame as it was received, still JPEG-encoded (``number`` and ``capture_time_us`` as
+    in :class:`Frame`; ``sensor_px`` (width, height) the full sensor its binning is inferred
+    from; ``color`` decodes BGR instead of greyscale).
+
+    :meth:`decoded` is CPU-bound (about 1 ms at 648x486): a consumer calls it in the worker
+    thread that then processes the frame, so that decoding costs no thread hop of its own
+    and the image is still in that core's cache when the detector reads it.
+    """
+
+    jpeg: bytes
+    number: int
+    capture_time_us: int
+    sensor_px: tuple[int, int]
+    color: bool = False
+
+    def decoded(self) -> Frame:
+        """The decoded :class:`Frame`; raises :class:`FrameDecodeError` for bytes that are
+        not a JPEG and :class:`FrameSourceError` for an image no binning of the sensor makes."""
+        flags = cv2.IMREAD_COLOR if self.color else cv2.IMREAD_GRAYSCALE
+        image = cv2.imdecode(np.frombuffer(self.jpeg, np.uint8), flags)
+        if image is None:
+            raise FrameDecodeError(f"frame {self.number} is not a decodable JPEG")
+        try:
+            binning = binning_of(image.shape, self.sensor_px)
+        except ValueError as exc:
+            raise FrameSourceError(f"frame {self.number}: {exc}") from None
+        return Frame(image, self.number, self.capture_time_us, binning)
 
 
 @runtime_checkable

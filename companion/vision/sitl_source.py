@@ -3,7 +3,8 @@
 Datagrams are reassembled as they arrive (in the event loop: it is a dictionary update);
 only the newest complete JPEG is kept, and it is decoded off the event loop when the
 consumer asks for the next frame, so frames the controller has no time for are never
-decoded.
+decoded. With ``decode=False`` the consumer gets the :class:`JpegFrame` and decodes it
+itself, in the thread that processes it (the daemon: one worker hop per frame, not two).
 """
 
 from __future__ import annotations
@@ -12,11 +13,13 @@ import asyncio
 import logging
 import socket
 
-import cv2
-import numpy as np
-
-from companion.vision.camera import binning_of
-from companion.vision.frame import Frame, FrameSourceError, FrameTimeoutError
+from companion.vision.frame import (
+    Frame,
+    FrameDecodeError,
+    FrameSourceError,
+    FrameTimeoutError,
+    JpegFrame,
+)
 from companion.vision.frame_protocol import EncodedFrame, FrameReassembler
 
 log = logging.getLogger(__name__)
@@ -41,8 +44,9 @@ class SitlUdpFrameSource:
     ``port`` 0 binds any free port (``port`` holds the bound one after :meth:`open`).
     ``sensor_px`` (width, height) is the profile's full sensor, from which each frame's
     binning is inferred. ``timeout_s`` bounds each wait; ``color`` decodes BGR instead of
-    greyscale. Counters: ``received``, ``stale`` (complete frames replaced by a newer one
-    before being read), ``undecodable``, and the reassembler's ``bad``/``dropped``.
+    greyscale; ``decode`` False yields :class:`JpegFrame` (the consumer decodes). Counters:
+    ``received``, ``stale`` (complete frames replaced by a newer one before being read),
+    ``undecodable`` (decoded here), and the reassembler's ``bad``/``dropped``.
     """
 
     def __init__(
@@ -52,11 +56,13 @@ class SitlUdpFrameSource:
         sensor_px: tuple[int, int],
         timeout_s: float = 1.0,
         color: bool = False,
+        decode: bool = True,
     ) -> None:
         self.host, self.port = host, port
         self.sensor_px = sensor_px
         self.timeout_s = timeout_s
         self.color = color
+        self.decode = decode
         self.reassembler = FrameReassembler()
         self.received = 0
         self.stale = 0
@@ -126,7 +132,7 @@ class SitlUdpFrameSource:
         self._latest = frame
         self._event.set()
 
-    async def __anext__(self) -> Frame:
+    async def __anext__(self) -> Frame | JpegFrame:
         if self._transport is None and not self._closed:
             raise FrameSourceError(f"{self.name}: open() the source before reading")
         loop = asyncio.get_running_loop()
@@ -144,21 +150,19 @@ class SitlUdpFrameSource:
                     ) from None
                 continue
             encoded, self._latest = self._latest, None
-            image = await asyncio.to_thread(_decode, encoded.jpeg, self.color)
-            if image is None:
-                self.undecodable += 1
-                log.warning(
-                    "frame %d from %s is not a decodable JPEG", encoded.frame_number, self.name
-                )
-                continue
+            frame = JpegFrame(
+                encoded.jpeg,
+                encoded.frame_number,
+                encoded.capture_time_us,
+                self.sensor_px,
+                self.color,
+            )
+            if not self.decode:
+                return frame
             try:
-                binning = binning_of(image.shape, self.sensor_px)
-            except ValueError as exc:
-                msg = f"{self.name}: frame {encoded.frame_number}: {exc}"
-                raise FrameSourceError(msg) from None
-            return Frame(image, encoded.frame_number, encoded.capture_time_us, binning)
-
-
-def _decode(jpeg: bytes, color: bool) -> np.ndarray | None:
-    flags = cv2.IMREAD_COLOR if color else cv2.IMREAD_GRAYSCALE
-    return cv2.imdecode(np.frombuffer(jpeg, np.uint8), flags)
+                return await asyncio.to_thread(frame.decoded)
+            except FrameDecodeError as exc:
+                self.undecodable += 1
+                log.warning("%s from %s", exc, self.name)
+            except FrameSourceError as exc:
+                raise FrameSourceError(f"{self.name}: {exc}") from None

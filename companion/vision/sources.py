@@ -10,17 +10,21 @@ from companion.vision.video_source import VideoCaptureSource
 
 
 def make_frame_source(
-    vision: VisionConfig, camera: CameraModel, clock_us: Callable[[], int]
+    vision: VisionConfig, camera: CameraModel, clock_us: Callable[[], int], decode: bool = True
 ) -> SitlUdpFrameSource | VideoCaptureSource:
     """An unopened source: ``async with make_frame_source(...) as frames: ...``.
 
     ``clock_us`` (thread-safe, us on the autopilot's clock) times the arrival of frames that
     carry no capture time of their own (``video``); the SITL's frames carry theirs.
+    ``decode`` False lets a source that receives encoded frames (``sitl_udp``) yield them
+    encoded (:class:`~companion.vision.frame.JpegFrame`); ``video`` frames come decoded.
     """
     src = vision.source
     color = vision.detector.polarity == "color"
     if src.kind == "sitl_udp":
-        return SitlUdpFrameSource(src.host, src.port, camera.sensor_px, src.timeout_s, color)
+        return SitlUdpFrameSource(
+            src.host, src.port, camera.sensor_px, src.timeout_s, color, decode=decode
+        )
     assert src.uri is not None  # checked by SourceConfig
     return VideoCaptureSource(
         src.uri,

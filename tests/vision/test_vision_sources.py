@@ -12,7 +12,12 @@ import cv2
 import numpy as np
 import pytest
 
-from companion.vision.frame import FrameSourceError, FrameTimeoutError
+from companion.vision.frame import (
+    FrameDecodeError,
+    FrameSourceError,
+    FrameTimeoutError,
+    JpegFrame,
+)
 from companion.vision.frame_protocol import (
     CHUNK_BYTES,
     HEADER,
@@ -164,6 +169,30 @@ def test_udp_source_rejects_frames_of_the_wrong_size():
             _send(src.port, pack_frame(jpeg(np.zeros((480, 640), np.uint8)), 1, 0))
             with pytest.raises(FrameSourceError, match="640x480"):
                 await src.__anext__()
+
+    asyncio.run(run())
+
+
+def test_udp_source_can_leave_decoding_to_the_consumer():
+    async def run():
+        async with SitlUdpFrameSource("127.0.0.1", 0, SENSOR, 2.0, decode=False) as src:
+            image = numbered_image(7)
+            _send(src.port, pack_frame(jpeg(image), 7, 700_000))
+            encoded = await src.__anext__()
+            assert isinstance(encoded, JpegFrame)
+            assert (encoded.number, encoded.capture_time_us) == (7, 700_000)
+            frame = encoded.decoded()
+            assert (frame.number, frame.capture_time_us, frame.binning) == (7, 700_000, 4)
+            assert np.mean(np.abs(frame.image.astype(int) - image)) < 20
+            assert frame.decoded() is frame  # a decoded frame decodes to itself
+            # Bytes that are no JPEG are the consumer's to count; the source stays usable.
+            _send(src.port, pack_frame(b"not a jpeg at all", 8, 800_000))
+            with pytest.raises(FrameDecodeError, match="frame 8"):
+                (await src.__anext__()).decoded()
+            _send(src.port, pack_frame(jpeg(np.zeros((480, 640), np.uint8)), 9, 900_000))
+            with pytest.raises(FrameSourceError, match="640x480"):
+                (await src.__anext__()).decoded()
+            assert src.undecodable == 0
 
     asyncio.run(run())
 
