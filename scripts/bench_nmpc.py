@@ -225,7 +225,6 @@ def main(argv: list[str]) -> int:
         ("sqpmethod/qpoases", {"qpsol": "qpoases"}),
         ("sqpmethod/hpipm, no backup", {"qpsol": "hpipm", "backup_qpsol": "none"}),
         ("ipopt tuned, jit", {"method": "ipopt"}),
-        ("fatrop, jit", {"method": "fatrop"}),
         ("RTI: sqpmethod/qrqp 1 iteration", {"rti": True, "backup_qpsol": "none"}),
     ]
     others = [build(name, with_solver(base, **kw), design4) for name, kw in configs]

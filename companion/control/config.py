@@ -75,8 +75,11 @@ class SolverConfig:
 
     ``method``: ``sqpmethod`` (with ``qpsol``), ``ipopt`` (nlpsol, warm-started, the
     reference kept selectable), ``opti_ipopt`` (CasADi Opti + IPOPT at its default options: the
-    paper's set-up, for benchmarks), ``fatrop``. ``rti`` limits sqpmethod to one QP per solve
-    (a real-time iteration: faster, but its inputs differ from the converged ones).
+    paper's set-up, for benchmarks). No ``fatrop``: its structure detection needs x_0 as a
+    variable, which this problem keeps as the parameter (a smaller QP); laid out for it, it
+    was slower (N = 20: median 0.9-1.1 ms, p99 3-8 ms; sqpmethod/qrqp 0.47 and 4.5 ms).
+    ``rti`` limits sqpmethod to one QP per solve (a real-time iteration: faster, but its
+    inputs differ from the converged ones).
     ``backup_qpsol``: for sqpmethod, a second QP solver tried when the first fails (qrqp is
     fast but stalls on some indefinite QPs that qpOASES solves); ``none`` disables it.
     ``rescue``: for sqpmethod, ``ipopt`` is tried last when every SQP attempt failed (slow,
@@ -95,7 +98,7 @@ class SolverConfig:
     defaults).
     """
 
-    method: Literal["sqpmethod", "ipopt", "opti_ipopt", "fatrop"] = "sqpmethod"
+    method: Literal["sqpmethod", "ipopt", "opti_ipopt"] = "sqpmethod"
     qpsol: Literal["qrqp", "hpipm", "osqp", "qpoases"] = "qrqp"
     backup_qpsol: Literal["none", "qrqp", "hpipm", "osqp", "qpoases"] = "qpoases"
     rescue: Literal["none", "ipopt"] = "ipopt"

@@ -428,16 +428,6 @@ def _nlpsol_options(cfg: SolverConfig, structure: dict[str, Any]) -> tuple[str, 
             "ipopt.warm_start_mult_bound_push": 1e-9,
         }
         return "ipopt", opts | cfg.options
-    if cfg.method == "fatrop":
-        opts = {
-            "print_time": False,
-            "error_on_fail": False,
-            "structure_detection": "auto",
-            "fatrop.print_level": 0,
-            "fatrop.mu_init": 1e-2,
-            "fatrop.tol": 1e-5,
-        }
-        return "fatrop", opts | cfg.options
     raise ValueError(f"no nlpsol options for method {cfg.method!r}")
 
 
