@@ -354,11 +354,6 @@ class Companion:
         # over the averaging window; the attitudes the jerk estimate searches.
         since = min(capture, now_us) - round(self.profile.servo.velocity_window_s * 1e6)
         recent = itertools.islice(reversed(st.attitude_samples), JERK_SAMPLES)
-        last = self._last_result
-        following = self._follower is not None and not self._follower.done()
-        plan = None
-        if following and last is not None and last.u_pred is not None:
-            plan = (last.u_pred, self._last_result_us, self.profile.control.delta_s * 1e6)
         return ServoInputs.copy_of(
             st.attitude.q,
             st.velocity_ned,
@@ -367,7 +362,6 @@ class Companion:
             [(a.time_us, a.q) for a in recent][::-1],
             self._last_u,
             self._vertical,
-            plan,
         )
 
     def _frame_step(

@@ -135,7 +135,6 @@ class VerticalLag:
         # The response from _t_us on: it starts at _value and heads for _command.
         self._value, self._command, self._t_us = 0.0, 0.0, None
         self._pending: list[tuple[int, float]] = []  # (takes over at us, h3) not yet acting
-        self.last_command_us: int | None = None  # when the newest command was given
 
     def _follow(self, value: float, command: float, dt_us: float) -> float:
         if self.tau_s <= 0.0:
@@ -161,7 +160,6 @@ class VerticalLag:
                 self._value = self._follow(self._value, self._command, t_on - self._t_us)
             self._command, self._t_us = h, t_on
         self._pending.append((t_us + self.delay_us, float(h3)))
-        self.last_command_us = t_us
 
 
 def window_mean_velocity(
@@ -273,8 +271,7 @@ class ServoInputs:
     ``q`` attitude now (w, x, y, z; FRD -> NED), ``v_ned`` the newest velocity estimate (m/s,
     NED) stamped ``v_time_us``; ``v_samples`` the recent (time, v NED) estimates;
     ``attitudes`` the recent (time, q); ``last_u`` the input commanded last (NMPC u);
-    ``vertical`` a copy of the vertical-acceleration model; ``plan`` (u_pred (N, 4), t0 us,
-    delta us) the plan whose inputs are being applied at t0 + k delta, if one is.
+    ``vertical`` a copy of the vertical-acceleration model.
     """
 
     q: tuple[float, float, float, float]
@@ -284,28 +281,6 @@ class ServoInputs:
     attitudes: list[tuple[int, tuple[float, float, float, float]]]
     last_u: np.ndarray
     vertical: VerticalLag
-    plan: tuple[np.ndarray, int, float] | None = None
-
-    def commands_at(self, now_us: int) -> tuple[np.ndarray, VerticalLag]:
-        """(input in effect, vertical model) at ``now_us``: the plan's inputs due by then that
-        were not applied yet when this was copied, applied to copies (the worker solves a few
-        ms after the copy, and a plan step falls due in that window at every frame)."""
-        if self.plan is None:
-            return self.last_u, self.vertical
-        u_pred, t0_us, delta_us = self.plan
-        last_u, vertical = self.last_u, self.vertical
-        done = vertical.last_command_us
-        for k in range(1, u_pred.shape[0]):
-            t_k = t0_us + int(k * delta_us)  # as the plan follower stamps it
-            if t_k > now_us:
-                break
-            if done is not None and t_k <= done:
-                continue
-            if vertical is self.vertical:
-                vertical = copy.deepcopy(vertical)
-            vertical.command(t_k, float(u_pred[k][2]))
-            last_u = np.asarray(u_pred[k], dtype=float)
-        return last_u, vertical
 
     @staticmethod
     def copy_of(
@@ -316,10 +291,8 @@ class ServoInputs:
         attitudes: Sequence[tuple[int, tuple[float, float, float, float]]],
         last_u: np.ndarray,
         vertical: VerticalLag,
-        plan: tuple[np.ndarray, int, float] | None = None,
     ) -> ServoInputs:
-        """An independent copy (the lists, the input, the lag model, the plan) of the
-        arguments."""
+        """An independent copy (the lists, the input and the lag model) of the arguments."""
         return ServoInputs(
             q,
             v_ned,
@@ -328,7 +301,6 @@ class ServoInputs:
             list(attitudes),
             np.array(last_u, dtype=float),
             copy.deepcopy(vertical),
-            None if plan is None else (np.array(plan[0], dtype=float), plan[1], plan[2]),
         )
 
 
@@ -353,10 +325,9 @@ def servo_state(
         return x_measured, x, yaw
     dp = displacement_ned(inputs.v_samples, capture_us, now_us)
     x[:4] = bridge_features(s, dp, yaw if yaw_then is None else yaw_then, yaw, z_star)
-    last_u, vertical = inputs.commands_at(now_us)
-    tpm = thrust_per_mass(last_u)
+    tpm = thrust_per_mass(inputs.last_u)
     a_now = measured_accel_v(inputs.q, yaw, tpm)
-    a_now[2] = vertical.at(now_us)
+    a_now[2] = inputs.vertical.at(now_us)
     window_us = round(cfg.velocity_window_s * 1e6)
     mean = window_mean_velocity(inputs.v_samples, window_us) if window_us else None
     if mean is not None:
@@ -366,5 +337,7 @@ def servo_state(
     tau2 = np.array([cfg.attitude_lag_t2_s2, cfg.attitude_lag_t2_s2, 0.0])
     jerk = horizontal_jerk_v(inputs.attitudes, yaw, tpm)
     v_age_s = (now_us - (inputs.v_time_us or now_us)) / 1e6
-    x = predict_settled(x, last_u, a_now, tau, cfg.actuation_delay_s, z_star, v_age_s, jerk, tau2)
+    x = predict_settled(
+        x, inputs.last_u, a_now, tau, cfg.actuation_delay_s, z_star, v_age_s, jerk, tau2
+    )
     return x_measured, x, yaw

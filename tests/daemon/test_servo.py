@@ -285,35 +285,3 @@ def test_servo_inputs_are_a_copy_and_a_resting_state_stays_put():
     bridge_only = ServoConfig(predict_latency=True, attitude_lag_s=0.0)
     _, x, _ = servo_state(s, 150_000, 0.0, moving, 190_000, bridge_only, 1.0)
     np.testing.assert_allclose(x, [0.292, -0.2, 2.0, 0.1, 0.2, 0, 0], atol=1e-12)
-
-
-def test_servo_inputs_apply_the_plan_steps_due_since_the_copy():
-    u_pred = np.array([[0, 0, 0.1, 0], [0, 0, -0.5, 0], [0, 0, 0.3, 0], [0, 0, 0.2, 0]], float)
-    vertical = VerticalLag(0.02, 0.02)
-    vertical.command(1_000_000, 0.1)  # step 0 applied at t0 = 1 s
-    inputs = ServoInputs.copy_of(
-        (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 1_000_000, [], [], u_pred[0], vertical,
-        (u_pred, 1_000_000, 100_000.0),
-    )  # fmt: skip
-    # Before step 1 falls due: as copied.
-    last_u, lag = inputs.commands_at(1_099_000)
-    np.testing.assert_array_equal(last_u, u_pred[0])
-    assert lag is inputs.vertical
-    # Step 1 fell due at 1.1 s and the follower had not applied it when copied: it is now,
-    # to a copy (the inputs stay as copied), and the model follows the new command.
-    last_u, lag = inputs.commands_at(1_101_000)
-    np.testing.assert_array_equal(last_u, u_pred[1])
-    assert lag is not inputs.vertical and lag.last_command_us == 1_100_000
-    expected = VerticalLag(0.02, 0.02)
-    expected.command(1_000_000, 0.1)
-    expected.command(1_100_000, -0.5)
-    assert lag.at(1_150_000) == pytest.approx(expected.at(1_150_000))
-    assert inputs.vertical.last_command_us == 1_000_000
-    # A step the follower applied before the copy is not applied twice.
-    vertical.command(1_100_000, -0.5)
-    applied = ServoInputs.copy_of(
-        (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 1_000_000, [], [], u_pred[1], vertical,
-        (u_pred, 1_000_000, 100_000.0),
-    )  # fmt: skip
-    last_u, lag = applied.commands_at(1_150_000)
-    assert lag is applied.vertical and lag.last_command_us == 1_100_000
