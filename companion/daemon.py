@@ -1,12 +1,9 @@
 """The companion process: frames and telemetry in, NMPC setpoints out, a supervisor in charge.
 
 Three tasks, all owned and cancelled by :class:`Companion`:
-- frames: newest frame -> decode and vision pipeline (in the worker thread) -> latest feature
-  vector; while servoing, the same worker call goes on to the NMPC solve of the tick the
-  frame will trigger (from a copy of the telemetry it needs), so that the frame's path to
-  its setpoint crosses threads twice, not four times;
+- frames: newest frame -> vision pipeline (in a worker thread) -> latest feature vector;
 - control: every delta of *autopilot* time -> supervisor step -> its action (servo: features +
-  velocity -> NMPC solve, or the frame's own when it was made -> setpoint for the link);
+  velocity -> NMPC solve in a worker thread -> setpoint for the link to stream);
 - the link's own tasks (heartbeat, setpoint stream, telemetry).
 Commands (arm, takeoff, OFFBOARD, hold, land) run as tasks too, so a slow ACK never stalls
 the loop, and the supervisor hears back through ``done()`` / ``failed()``.
@@ -31,6 +28,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from companion.control import design as design_file
 from companion.control.nmpc import RobustNMPC, SolveResult
+from companion.control.setpoints import rz, thrust_per_mass
 from companion.desired import desired_features
 from companion.flight_log import FlightLog
 from companion.link.config import with_instance
@@ -41,13 +39,16 @@ from companion.link.setpoints import Setpoint, climb_velocity, hold_velocity
 from companion.profile import Profile
 from companion.rotations import roll_pitch_of, yaw_of
 from companion.servo import (
-    ServoInputs,
     VerticalLag,
     brake_input,
-    samples_since,
-    servo_state,
+    bridge_features,
+    displacement_ned,
+    horizontal_jerk_v,
+    measured_accel_v,
+    predict_settled,
     setpoint_for,
     state_vector,
+    window_mean_velocity,
 )
 from companion.supervisor.machine import Action, Observation, State, Supervisor
 from companion.vision.attitude import AttitudeLookupError
@@ -81,24 +82,6 @@ def _percentile(values: list[float], q: float) -> float:
     return float(np.percentile(values, q)) if values else math.nan
 
 
-# A servo step's inputs and the autopilot clock (local monotonic s, autopilot us, rate) then.
-PresolveInputs = tuple[ServoInputs, tuple[float, int, float]]
-
-
-@dataclasses.dataclass(frozen=True)
-class Presolved:
-    """A servo step the worker computed right after frame ``frame_number``'s features: the
-    autopilot time it solved at (us), the states (7,) and yaw (rad) of
-    :func:`~companion.servo.servo_state`, and the solve."""
-
-    frame_number: int
-    now_us: int
-    x_measured: np.ndarray
-    x: np.ndarray
-    yaw: float
-    result: SolveResult
-
-
 @dataclasses.dataclass
 class Stats:
     frames: int = 0
@@ -106,7 +89,6 @@ class Stats:
     frames_dropped: int = 0  # gaps in frame numbers
     rejected: dict[str, int] = dataclasses.field(default_factory=dict)
     solves: int = 0
-    presolved: int = 0  # solves the frame's worker call made (the rest: the tick's own)
     late_solves: int = 0
     fallbacks: int = 0
     solve_ms: list[float] = dataclasses.field(default_factory=list)
@@ -119,7 +101,6 @@ class Stats:
             "frames_dropped": self.frames_dropped,
             "rejected": self.rejected,
             "solves": self.solves,
-            "presolved": self.presolved,
             "late_solves": self.late_solves,
             "fallbacks": self.fallbacks,
             "solve_ms_median": round(_percentile(self.solve_ms, 50), 4),
@@ -154,12 +135,8 @@ class Companion:
         self.supervisor.on_transition = self._on_transition
         self.stats = Stats()
         self.nmpc: RobustNMPC | None = None
-        # One worker owns the NMPC and the vision pipeline: a frame's detection and solve run
-        # in one call, and no two solves ever overlap.
-        self._worker = DaemonExecutor("pipeline")
-        self._presolved: Presolved | None = None
-        self._pauses = 0  # servo pauses so far: a presolve made across one is dropped
-        self._last_tick_us: int | None = None
+        self._vision_pool = DaemonExecutor("vision")
+        self._solver_pool = DaemonExecutor("nmpc")
         self._feature: FeatureResult | None = None
         self._new_feature = False
         self._feature_event = asyncio.Event()
@@ -193,7 +170,7 @@ class Companion:
                 loop.add_signal_handler(sig, self.request_stop)
         try:
             log.info("building the NMPC (%s)", self.profile.control.solver.method)
-            self.nmpc = await loop.run_in_executor(self._worker, self._build_nmpc)
+            self.nmpc = await loop.run_in_executor(self._solver_pool, self._build_nmpc)
             log.info("NMPC ready (compiled: %s)", self.nmpc.compiled)
             # Encoded frames are decoded in the vision worker, with their detection.
             source = make_frame_source(
@@ -211,12 +188,14 @@ class Companion:
                 task.cancel()
             await asyncio.gather(*self._tasks, return_exceptions=True)
             await self.link.close()
-            self._worker.shutdown(wait=False, cancel_futures=True)
+            for pool in (self._vision_pool, self._solver_pool):
+                pool.shutdown(wait=False, cancel_futures=True)
             # The last detection or solve may still be running: one left in native code when
             # the interpreter finalizes aborts the process (exit -6 after a clean flight; seen
             # in 1 of 6 MPEG-TS flights). Bounded, so a stuck solver cannot hold up the exit.
-            if not await asyncio.to_thread(self._worker.join, EXIT_JOIN_S):
-                log.warning("%s worker still busy at exit", self._worker.name)
+            for pool in (self._vision_pool, self._solver_pool):
+                if not await asyncio.to_thread(pool.join, EXIT_JOIN_S):
+                    log.warning("%s worker still busy at exit", pool.name)
             if self.flight_log is not None:
                 self.flight_log.close()
 
@@ -254,12 +233,10 @@ class Companion:
     def _on_transition(self, old: State, new: State, reason: str) -> None:
         if new in (State.PRIMING, State.TARGET_LOST, State.SOLVER_HOLD, State.LINK_LOST):
             # The servo pauses: a stale warm start or plan would be worse than a cold start.
-            # The reset is queued on the worker, after any solve still running.
+            # The reset is queued on the solver's thread, after any solve still running.
             if self.nmpc is not None:
-                self._worker.submit(self.nmpc.reset)
+                self._solver_pool.submit(self.nmpc.reset)
             self._last_result = None
-            self._presolved = None
-            self._pauses += 1
             self._last_u = np.zeros(4)
             self._vertical.reset()
             if self._follower is not None:
@@ -298,11 +275,8 @@ class Companion:
             if self._last_frame_number is not None and frame.number > self._last_frame_number + 1:
                 st.frames_dropped += frame.number - self._last_frame_number - 1
             self._last_frame_number = frame.number
-            inputs, pauses = self._presolve_inputs(), self._pauses
             try:
-                result, pre = await loop.run_in_executor(
-                    self._worker, self._frame_step, frame, inputs
-                )
+                result = await loop.run_in_executor(self._vision_pool, self._features, frame)
             except FrameDecodeError as exc:
                 log.warning("%s", exc)
                 st.rejected[UNDECODABLE] = st.rejected.get(UNDECODABLE, 0) + 1
@@ -313,85 +287,15 @@ class Companion:
             if result.ok:
                 st.frames_valid += 1
                 self._feature = result
-                self._presolved = pre if pauses == self._pauses else None
                 self._new_feature = True
                 self._feature_event.set()
             else:
                 key = str(result.reason)
                 st.rejected[key] = st.rejected.get(key, 0) + 1
 
-    def _presolve_inputs(self) -> PresolveInputs | None:
-        """What the worker needs to solve the servo tick the next frame will trigger: the
-        servo's inputs (copied: the event loop goes on changing its own) and the autopilot
-        clock (local s, us, rate) to tell the time there; None when that tick will not
-        servo on a fresh frame (not servoing, no telemetry, a solve still running, the
-        last tick too recent), and the tick then solves itself."""
-        now = self.link.autopilot_time_us()
-        delta_us = self.profile.control.delta_s * 1e6
-        if (
-            self.nmpc is None
-            or now is None
-            or self.supervisor.state not in SERVO_STATES
-            or not self.link.healthy()
-            or (self._solving is not None and not self._solving.done())
-            or (self._last_tick_us is not None and now - self._last_tick_us < 0.75 * delta_us)
-        ):
-            return None
-        inputs = self._servo_inputs(now)
-        if inputs is None:
-            return None
-        return inputs, (time.monotonic(), now, self.link.clock.rate)
-
-    def _servo_inputs(self, now_us: int) -> ServoInputs | None:
-        """A copy of the telemetry and command history a servo step at about ``now_us``
-        reads; None without attitude or velocity yet."""
-        st = self.link.state
-        if st.velocity_ned is None or st.attitude is None:
-            return None
-        feat = self._feature
-        capture = now_us if feat is None else feat.capture_time_us
-        # Velocities since the frame's capture (an older one: the next frame's is later) and
-        # over the averaging window; the attitudes the jerk estimate searches.
-        since = min(capture, now_us) - round(self.profile.servo.velocity_window_s * 1e6)
-        recent = itertools.islice(reversed(st.attitude_samples), JERK_SAMPLES)
-        return ServoInputs.copy_of(
-            st.attitude.q,
-            st.velocity_ned,
-            st.velocity_time_us,
-            samples_since(st.velocity_samples, since),
-            [(a.time_us, a.q) for a in recent][::-1],
-            self._last_u,
-            self._vertical,
-        )
-
-    def _frame_step(
-        self, frame: Frame | JpegFrame, presolve: PresolveInputs | None
-    ) -> tuple[FeatureResult, Presolved | None]:
-        """In the worker: decode (if the source did not) and process one frame, then, given
-        ``presolve`` (:meth:`_presolve_inputs`) and features, solve the servo step at now."""
-        feat = self.pipeline.process(frame.decoded())
-        if presolve is None or not feat.ok or feat.s is None or self.nmpc is None:
-            return feat, None
-        inputs, (local_s, ap_us, rate) = presolve
-        now_us = ap_us + round((time.monotonic() - local_s) * rate * 1e6)
-        x_measured, x, yaw = self._servo_state(feat, inputs, now_us)
-        result = self.nmpc.solve(x, now_us / 1e6)
-        return feat, Presolved(feat.frame_number, now_us, x_measured, x, yaw, result)
-
-    def _servo_state(
-        self, feat: FeatureResult, inputs: ServoInputs, now_us: int
-    ) -> tuple[np.ndarray, np.ndarray, float]:
-        """:func:`~companion.servo.servo_state` of ``feat`` (any thread: the attitude history
-        is thread-safe)."""
-        assert feat.s is not None
-        try:
-            yaw_then: float | None = yaw_of(tuple(self.pipeline.history.at(feat.capture_time_us)))
-        except AttitudeLookupError:
-            yaw_then = None  # the frame outlived the history: its s as measured
-        cfg = self.profile
-        return servo_state(
-            feat.s, feat.capture_time_us, yaw_then, inputs, now_us, cfg.servo, cfg.desired.height_m
-        )
+    def _features(self, frame: Frame | JpegFrame) -> FeatureResult:
+        """Decode (if the source did not) and process one frame: in the vision worker."""
+        return self.pipeline.process(frame.decoded())
 
     # ------------------------------------------------------------------ control
     async def _control(self) -> int:
@@ -399,6 +303,7 @@ class Companion:
         1.2 delta after the previous tick, in autopilot time: the frame that is solved on is
         then only milliseconds old, yet the loop never waits long when no frame comes."""
         delta_us = int(self.profile.control.delta_s * 1e6)
+        last_tick: int | None = None
         while True:
             now = self.link.autopilot_time_us()
             if now is None:
@@ -407,7 +312,6 @@ class Companion:
                     return 0
                 continue
             self._feature_event.clear()  # before reading the flag: a later frame re-sets it
-            last_tick = self._last_tick_us
             fresh = self._new_feature and (last_tick is None or now - last_tick >= 0.75 * delta_us)
             due = last_tick is None or now - last_tick >= 1.2 * delta_us
             if not (fresh or due or not self.link.healthy()):
@@ -418,7 +322,7 @@ class Companion:
                         await self._feature_event.wait()
                 continue
             self._new_feature = False
-            self._last_tick_us = now
+            last_tick = now
             self._tick_on_frame = fresh
             action = await self._tick(now)
             if action == Action.EXIT:
@@ -504,27 +408,37 @@ class Companion:
 
     async def _servo(self, now_us: int, row: dict[str, Any]) -> None:
         feat = self._feature
+        st = self.link.state
         assert feat is not None and feat.s is not None and self.nmpc is not None
-        pre, self._presolved = self._presolved, None
-        if pre is not None and pre.frame_number == feat.frame_number:
-            # The frame's worker call solved this step already: from its own "now".
-            now_us, x_measured, x, yaw, result = (
-                pre.now_us,
-                pre.x_measured,
-                pre.x,
-                pre.yaw,
-                pre.result,
+        if st.velocity_ned is None or st.attitude is None:
+            self.link.set_setpoint(self._hold_setpoint())
+            return
+        yaw = yaw_of(st.attitude.q)
+        x_measured = state_vector(feat.s, st.velocity_ned, yaw)
+        x = x_measured.copy()
+        cfg = self.profile
+        if cfg.servo.predict_latency:
+            z = cfg.desired.height_m
+            x[:4] = self._bridged_features(feat, yaw, now_us)
+            sv = cfg.servo
+            tpm = thrust_per_mass(self._last_u)
+            a_now = measured_accel_v(st.attitude.q, yaw, tpm)
+            a_now[2] = self._vertical.at(now_us)
+            window_us = round(sv.velocity_window_s * 1e6)
+            mean = window_mean_velocity(st.velocity_samples, window_us) if window_us else None
+            if mean is not None:
+                v_mean, back_s = mean
+                x[4:] = rz(yaw).T @ v_mean + a_now * back_s
+            tau = np.array([sv.attitude_lag_s, sv.attitude_lag_s, sv.thrust_lag_s])
+            tau2 = np.array([sv.attitude_lag_t2_s2, sv.attitude_lag_t2_s2, 0.0])
+            recent = itertools.islice(reversed(st.attitude_samples), JERK_SAMPLES)
+            history = [(a.time_us, a.q) for a in recent][::-1]
+            jerk = horizontal_jerk_v(history, yaw, tpm)
+            v_age_s = (now_us - (st.velocity_time_us or now_us)) / 1e6
+            x = predict_settled(
+                x, self._last_u, a_now, tau, sv.actuation_delay_s, z, v_age_s, jerk, tau2
             )
-            late = result.solve_time_s > self._solve_budget_s()
-            self.stats.presolved += 1
-            self.stats.late_solves += late
-        else:
-            inputs = self._servo_inputs(now_us)
-            if inputs is None:
-                self.link.set_setpoint(self._hold_setpoint())
-                return
-            x_measured, x, yaw = self._servo_state(feat, inputs, now_us)
-            result, late = await self._solve(x, now_us)
+        result, late = await self._solve(x, now_us)
         if result is not None:
             st_ = self.stats
             st_.solves += 1
@@ -608,21 +522,17 @@ class Companion:
             self.stats.late_solves += 1
             return None, True
         loop = asyncio.get_running_loop()
-        fut = loop.run_in_executor(self._worker, self.nmpc.solve, x, now_us / 1e6)
+        fut = loop.run_in_executor(self._solver_pool, self.nmpc.solve, x, now_us / 1e6)
         self._solving = fut
+        cfg = self.profile
+        rate = max(self.link.clock.rate, 1e-3)  # autopilot s per local s
+        budget = cfg.servo.late_fraction * cfg.control.delta_s / rate
         try:
-            async with asyncio.timeout(self._solve_budget_s()):
+            async with asyncio.timeout(max(budget, 0.002)):
                 return await asyncio.shield(fut), False
         except TimeoutError:
             self.stats.late_solves += 1
             return None, True
-
-    def _solve_budget_s(self) -> float:
-        """Local seconds a solve may take before it is late (``servo.late_fraction`` of
-        delta in autopilot time; 2 ms at least)."""
-        cfg = self.profile
-        rate = max(self.link.clock.rate, 1e-3)  # autopilot s per local s
-        return max(cfg.servo.late_fraction * cfg.control.delta_s / rate, 0.002)
 
     async def _follow_plan(self, u_pred: np.ndarray, t0_us: int) -> None:
         """Apply the plan's next inputs on time (t0 + k delta, autopilot clock) until a newer
@@ -644,6 +554,17 @@ class Companion:
             u = np.asarray(u_pred[k], dtype=float)
             self._apply_input(t0_us + int(k * delta_us), u)
             self.link.set_setpoint(self._setpoint(u, x, yaw))
+
+    def _bridged_features(self, feat: FeatureResult, yaw_now: float, now_us: int) -> np.ndarray:
+        """The frame's s brought from its capture time to ``now_us`` with the autopilot's
+        velocity estimate and yaw (:func:`companion.servo.bridge_features`)."""
+        assert feat.s is not None
+        try:
+            yaw_then = yaw_of(tuple(self.pipeline.history.at(feat.capture_time_us)))
+        except AttitudeLookupError:
+            yaw_then = yaw_now  # the frame outlived the history: its s as measured
+        dp = displacement_ned(self.link.state.velocity_samples, feat.capture_time_us, now_us)
+        return bridge_features(feat.s, dp, yaw_then, yaw_now, self.profile.desired.height_m)
 
     def _apply_input(self, t_us: int, u: np.ndarray) -> None:
         """``u`` is what the vehicle is commanded from ``t_us`` (autopilot time) on."""

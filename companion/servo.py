@@ -5,36 +5,20 @@ roll/pitch); NED for what the autopilot receives.
 
 from __future__ import annotations
 
-import copy
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
 from companion.control.model import f_numpy, step_numpy
-from companion.control.setpoints import attitude_target, rz, thrust_per_mass, velocity_target
+from companion.control.setpoints import attitude_target, rz, velocity_target
 from companion.link.setpoints import AttitudeSetpoint, Setpoint, VelocitySetpoint
-from companion.profile import ServoConfig
-from companion.rotations import yaw_of
 
 
 def state_vector(s: np.ndarray, v_ned: tuple[float, float, float], yaw: float) -> np.ndarray:
     """x = (s1, s2, s3, s4, v^v) with v^v = Rz(psi)^T v^n (m/s, V)."""
     v_v = rz(yaw).T @ np.asarray(v_ned, dtype=float)
     return np.concatenate([np.asarray(s, dtype=float), v_v])
-
-
-def samples_since(samples: Sequence[tuple[int, Any]], t_us: int) -> list[tuple[int, Any]]:
-    """The (time us, value) samples (oldest first) from the last one at or before ``t_us``
-    on (all of them if none is that old), walked from the newest end."""
-    tail = []
-    for sample in reversed(samples):
-        tail.append(sample)
-        if sample[0] <= t_us:
-            break
-    return tail[::-1]
 
 
 def displacement_ned(
@@ -47,9 +31,13 @@ def displacement_ned(
         return np.zeros(3)
     # Only the samples from the last one at or before t0 on matter: a few of the hundreds
     # kept (converting them all cost 0.1 ms a tick, on the latency's path).
-    tail = samples_since(samples, t0_us)
-    t = np.array([s[0] for s in tail], dtype=float)
-    v = np.array([s[1] for s in tail], dtype=float)
+    tail = []
+    for sample in reversed(samples):
+        tail.append(sample)
+        if sample[0] <= t0_us:
+            break
+    t = np.array([s[0] for s in reversed(tail)], dtype=float)
+    v = np.array([s[1] for s in reversed(tail)], dtype=float)
     inner = (t > t0_us) & (t < t1_us)
     knots = np.concatenate([[t0_us], t[inner], [t1_us]])
     vel = np.column_stack([np.interp(knots, t, v[:, i]) for i in range(3)])
@@ -261,83 +249,3 @@ def setpoint_for(
         tuple(float(c) for c in v.accel_ned),  # type: ignore[arg-type]
         v.yaw_rate,
     )
-
-
-@dataclass(frozen=True)
-class ServoInputs:
-    """What one servo step reads besides the frame's features, copied out of the event loop's
-    state so that a worker thread may compute the step (times autopilot us, oldest first).
-
-    ``q`` attitude now (w, x, y, z; FRD -> NED), ``v_ned`` the newest velocity estimate (m/s,
-    NED) stamped ``v_time_us``; ``v_samples`` the recent (time, v NED) estimates;
-    ``attitudes`` the recent (time, q); ``last_u`` the input commanded last (NMPC u);
-    ``vertical`` a copy of the vertical-acceleration model.
-    """
-
-    q: tuple[float, float, float, float]
-    v_ned: tuple[float, float, float]
-    v_time_us: int | None
-    v_samples: list[tuple[int, tuple[float, float, float]]]
-    attitudes: list[tuple[int, tuple[float, float, float, float]]]
-    last_u: np.ndarray
-    vertical: VerticalLag
-
-    @staticmethod
-    def copy_of(
-        q: tuple[float, float, float, float],
-        v_ned: tuple[float, float, float],
-        v_time_us: int | None,
-        v_samples: Sequence[tuple[int, tuple[float, float, float]]],
-        attitudes: Sequence[tuple[int, tuple[float, float, float, float]]],
-        last_u: np.ndarray,
-        vertical: VerticalLag,
-    ) -> ServoInputs:
-        """An independent copy (the lists, the input and the lag model) of the arguments."""
-        return ServoInputs(
-            q,
-            v_ned,
-            v_time_us,
-            list(v_samples),
-            list(attitudes),
-            np.array(last_u, dtype=float),
-            copy.deepcopy(vertical),
-        )
-
-
-def servo_state(
-    s: np.ndarray,
-    capture_us: int,
-    yaw_then: float | None,
-    inputs: ServoInputs,
-    now_us: int,
-    cfg: ServoConfig,
-    z_star: float,
-) -> tuple[np.ndarray, np.ndarray, float]:
-    """(x measured, x the NMPC starts from, yaw now (rad)) of one servo step at ``now_us``
-    from features ``s`` captured at ``capture_us`` (yaw then ``yaw_then``; None: unknown, the
-    frame outlived the attitude history) and ``inputs``. With ``cfg.predict_latency`` the
-    features are bridged to now (:func:`bridge_features`) and the state is the lag-settled
-    one ``cfg.actuation_delay_s`` ahead (:func:`predict_settled`); else x is as measured."""
-    yaw = yaw_of(inputs.q)
-    x_measured = state_vector(s, inputs.v_ned, yaw)
-    x = x_measured.copy()
-    if not cfg.predict_latency:
-        return x_measured, x, yaw
-    dp = displacement_ned(inputs.v_samples, capture_us, now_us)
-    x[:4] = bridge_features(s, dp, yaw if yaw_then is None else yaw_then, yaw, z_star)
-    tpm = thrust_per_mass(inputs.last_u)
-    a_now = measured_accel_v(inputs.q, yaw, tpm)
-    a_now[2] = inputs.vertical.at(now_us)
-    window_us = round(cfg.velocity_window_s * 1e6)
-    mean = window_mean_velocity(inputs.v_samples, window_us) if window_us else None
-    if mean is not None:
-        v_mean, back_s = mean
-        x[4:] = rz(yaw).T @ v_mean + a_now * back_s
-    tau = np.array([cfg.attitude_lag_s, cfg.attitude_lag_s, cfg.thrust_lag_s])
-    tau2 = np.array([cfg.attitude_lag_t2_s2, cfg.attitude_lag_t2_s2, 0.0])
-    jerk = horizontal_jerk_v(inputs.attitudes, yaw, tpm)
-    v_age_s = (now_us - (inputs.v_time_us or now_us)) / 1e6
-    x = predict_settled(
-        x, inputs.last_u, a_now, tau, cfg.actuation_delay_s, z_star, v_age_s, jerk, tau2
-    )
-    return x_measured, x, yaw

@@ -9,9 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from companion.profile import ServoConfig
 from companion.servo import (
-    ServoInputs,
     VerticalLag,
     brake_input,
     bridge_features,
@@ -19,7 +17,6 @@ from companion.servo import (
     horizontal_jerk_v,
     measured_accel_v,
     predict_settled,
-    servo_state,
     window_mean_velocity,
 )
 
@@ -249,39 +246,3 @@ def test_bridged_features_are_the_features_where_the_vehicle_went(then, move, ya
     assert math.remainder(bridged[3] - s_now[3], math.pi / 2) == pytest.approx(0.0, abs=1e-9)
     if move != (0.0, 0.0, 0.0):  # without the bridge the frame's s is off by the motion
         assert np.max(np.abs(s_then[:3] - s_now[:3])) > 0.02
-
-
-def test_servo_inputs_are_a_copy_and_a_resting_state_stays_put():
-    cfg = ServoConfig(predict_latency=True, attitude_lag_s=0.06, actuation_delay_s=0.02)
-    v_samples = [(k * 20_000, (0.0, 0.0, 0.0)) for k in range(10)]
-    attitudes = [(k * 10_000, (1.0, 0.0, 0.0, 0.0)) for k in range(20)]
-    last_u = np.zeros(4)
-    vertical = VerticalLag(0.02, 0.02)
-    inputs = ServoInputs.copy_of(
-        (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 180_000, v_samples, attitudes, last_u, vertical
-    )
-    # The event loop goes on changing its own: the copy does not move.
-    v_samples.append((200_000, (1.0, 0.0, 0.0)))
-    last_u[2] = 1.0
-    vertical.command(180_000, 2.0)
-    assert len(inputs.v_samples) == 10 and inputs.last_u[2] == 0.0
-    assert inputs.vertical.at(400_000) == 0.0
-    # Hovering, level, nothing commanded: bridged and settled, the state is the measured one.
-    s = np.array([0.3, -0.2, 2.0, 0.1])
-    measured, x, yaw = servo_state(s, 150_000, 0.0, inputs, 190_000, cfg, 1.0)
-    np.testing.assert_allclose(measured, [0.3, -0.2, 2.0, 0.1, 0, 0, 0])
-    np.testing.assert_allclose(x, measured, atol=1e-12)
-    assert yaw == 0.0
-    # Off, x is the measurement even when moving.
-    north = [(k * 20_000, (0.2, 0.0, 0.0)) for k in range(10)]
-    moving = ServoInputs.copy_of(
-        (1.0, 0.0, 0.0, 0.0), (0.2, 0.0, 0.0), 180_000, north, attitudes, np.zeros(4), vertical
-    )
-    off = ServoConfig(predict_latency=False)
-    measured, x, _ = servo_state(s, 150_000, 0.0, moving, 190_000, off, 1.0)
-    np.testing.assert_array_equal(x, measured)
-    # Bridged only (no lags, no delay): 40 ms at 0.2 m/s north (yaw 0: V is NED) since the
-    # capture bring the target 8 mm back in s1 (z* = 1 m).
-    bridge_only = ServoConfig(predict_latency=True, attitude_lag_s=0.0)
-    _, x, _ = servo_state(s, 150_000, 0.0, moving, 190_000, bridge_only, 1.0)
-    np.testing.assert_allclose(x, [0.292, -0.2, 2.0, 0.1, 0.2, 0, 0], atol=1e-12)

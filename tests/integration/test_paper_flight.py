@@ -39,7 +39,3 @@ def test_paper_scenario_converges_inside_the_bounds(tmp_path: Path, mode: str):
     assert v.final_pose_error_m < 0.10
     assert v.final_yaw_error_rad < 0.05
     assert_converged_safely(res)
-    # A servo tick on a fresh frame flies the solve its frame's worker call made (the tick
-    # solves itself only when it starts the servo or a frame is late): most of them.
-    c = res.companion
-    assert c["presolved"] >= 0.8 * c["solves"] > 0, c
