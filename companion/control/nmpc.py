@@ -431,6 +431,10 @@ def _nlpsol_options(cfg: SolverConfig, structure: dict[str, Any]) -> tuple[str, 
     raise ValueError(f"no nlpsol options for method {cfg.method!r}")
 
 
+# The shift's inputs (a solution's entries) and the guess entries it writes from them.
+SHIFTED = {"x": "x0", "lam_x": "lam_x0", "lam_g": "lam_g0"}
+
+
 def local_law(K: np.ndarray, x: Any, x_ref: np.ndarray, u_max: np.ndarray) -> Any:
     """``K (x - xr)`` saturated to U on CasADi symbols (the rollout and the shift's new stage)."""
     return ca.fmin(ca.fmax(ca.mtimes(K, x - x_ref), -u_max), u_max)
@@ -780,13 +784,13 @@ class RobustNMPC:
             if lib is not None:
                 shift = ca.external(shift.name(), str(lib))
         lay = self.layout
-        self._shift_in = (np.zeros(lay.nw), np.zeros(lay.nw), np.zeros(lay.ng))
-        self._shift_buf, self._shift_trigger = shift.buffer()
-        guess = self.backend.args
-        for i, arr in enumerate(self._shift_in):
-            self._shift_buf.set_arg(i, memoryview(arr))
-        for i, key in enumerate(("x0", "lam_x0", "lam_g0")):
-            self._shift_buf.set_res(i, memoryview(guess[key]))
+        # The shift reads the last solution (copied in) and writes the primary's guess.
+        self._shift_in = {
+            "x": np.zeros(lay.nw),
+            "lam_x": np.zeros(lay.nw),
+            "lam_g": np.zeros(lay.ng),
+        }
+        self._shift_buf, self._shift_trigger = _bound(shift, self._shift_in, self.backend.args)
         self._mid_w, self._half_w = _box(self.problem.lbw, self.problem.ubw)
         self._mid_g, self._half_g = _box(self.problem.lbg, self.problem.ubg)
         self._scratch_w = np.empty_like(self._mid_w)
@@ -933,18 +937,17 @@ class RobustNMPC:
             f"nmpc_shift_n{lay.n}",
             [w, lam_x, lam_g],
             [ca.vertcat(*rows), lam_x[map_w.tolist()], lam_g[map_g.tolist()]],
+            list(SHIFTED),
+            [SHIFTED[key] for key in SHIFTED],
         )
 
     def _shift_warm_start(self, steps: int) -> None:
         """Shift the previous solution and multipliers ``steps`` stages earlier."""
         a, r = self.backend.args, self._warm_src.res
-        for key, arr in zip(("x", "lam_x", "lam_g"), self._shift_in, strict=True):
-            arr[:] = r[key]
         # The outputs are the primary's guess buffers (x0, lam_x0, lam_g0) themselves.
         for k in range(steps):
-            if k:
-                for key, arr in zip(("x0", "lam_x0", "lam_g0"), self._shift_in, strict=True):
-                    arr[:] = a[key]
+            for key, arr in self._shift_in.items():
+                arr[:] = a[SHIFTED[key]] if k else r[key]
             self._shift_trigger()
 
     def _cold_start(self, x: np.ndarray) -> None:
