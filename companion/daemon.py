@@ -90,6 +90,7 @@ class Stats:
     rejected: dict[str, int] = dataclasses.field(default_factory=dict)
     solves: int = 0
     late_solves: int = 0
+    prepared: int = 0  # solves whose warm start a preparation between frames made
     fallbacks: int = 0
     solve_ms: list[float] = dataclasses.field(default_factory=list)
     latency_ms: list[float] = dataclasses.field(default_factory=list)
@@ -102,6 +103,7 @@ class Stats:
             "rejected": self.rejected,
             "solves": self.solves,
             "late_solves": self.late_solves,
+            "prepared": self.prepared,
             "fallbacks": self.fallbacks,
             "solve_ms_median": round(_percentile(self.solve_ms, 50), 4),
             "solve_ms_p99": round(_percentile(self.solve_ms, 99), 4),
@@ -470,6 +472,8 @@ class Companion:
             self._follower = None
         if result is not None and not late and result.u_pred is not None:
             self._follower = self._spawn(self._follow_plan(result.u_pred, now_us), "plan")
+            if cfg.servo.prepare_next_solve and result.x_pred is not None:
+                self._prepare(result.x_pred[1], now_us)
         if result is not None:
             self._report(now_us, x, result)
         row.update(
@@ -501,6 +505,20 @@ class Companion:
                 else "",
             }
         )
+
+    def _prepare(self, x_next: np.ndarray, now_us: int) -> None:
+        """Queue the preparation of the next tick's solve (:meth:`RobustNMPC.prepare`) in the
+        solver's worker, idle until then; a tick that comes early waits behind it (a few
+        ms, inside its budget). It never raises; its future only counts the outcome."""
+        assert self.nmpc is not None
+        loop = asyncio.get_running_loop()
+        t_next_s = now_us / 1e6 + self.profile.control.delta_s
+        fut = loop.run_in_executor(self._solver_pool, self.nmpc.prepare, x_next, t_next_s)
+        fut.add_done_callback(self._count_prepared)
+
+    def _count_prepared(self, fut: asyncio.Future[bool]) -> None:
+        if not fut.cancelled() and fut.exception() is None and fut.result():
+            self.stats.prepared += 1
 
     async def _probe_solver(self, now_us: int) -> None:
         """While holding for solver failures, keep solving (without flying the result) so

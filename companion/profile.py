@@ -49,6 +49,10 @@ class ServoConfig:
     smooth).
     ``late_fraction``: a solve that takes longer than this fraction of delta (autopilot time)
     is late; the previous plan's next input is used.
+    ``prepare_next_solve``: after each solve, while the loop waits for the next frame, the
+    worker solves again from the state the plan predicts for the next tick
+    (:meth:`companion.control.nmpc.RobustNMPC.prepare`); the next solve starts from that
+    solution and needs fewer iterations between frame and setpoint (same answer).
     ``status_rate_hz``: NAMED_VALUE_FLOAT / log rate to the GCS.
     """
 
@@ -59,6 +63,7 @@ class ServoConfig:
     thrust_lag_s: float = field(default=0.0, metadata=non_negative())
     velocity_window_s: float = field(default=0.0, metadata=non_negative())
     late_fraction: float = field(default=0.5, metadata=non_negative())
+    prepare_next_solve: bool = True
     status_rate_hz: float = field(default=2.0, metadata=non_negative())
 
 

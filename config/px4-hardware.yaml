@@ -129,4 +129,5 @@ servo:
   attitude_lag_t2_s2: 0.0       # its T2 (second order; 0 = first-order lag)
   thrust_lag_s: 0.05            # vertical acceleration's mean delay minus that delay
   late_fraction: 0.5
+  prepare_next_solve: true
   status_rate_hz: 2.0

@@ -181,4 +181,5 @@ servo:
   thrust_lag_s: 0.01
   velocity_window_s: 0.05         # mean of 3 estimates at 50 Hz: the SITL's white noise / 1.7
   late_fraction: 0.5              # a solve slower than this fraction of delta is late
+  prepare_next_solve: true        # between frames, solve from the plan's next state (warm start)
   status_rate_hz: 2.0

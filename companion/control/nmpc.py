@@ -796,7 +796,8 @@ class RobustNMPC:
         self._scratch_w = np.empty_like(self._mid_w)
         self._scratch_g = np.empty_like(self._mid_g)
         self._have_warm = False
-        self._t_prev: float | None = None
+        self._t_prev: float | None = None  # time of the plan (the fallback flies it)
+        self._t_warm: float | None = None  # time the warm start (_warm_src.res) is for
         self._plan_u: np.ndarray | None = None
         self.warmup()
 
@@ -836,6 +837,7 @@ class RobustNMPC:
         """Forget the warm start (e.g. after a pause of the servo)."""
         self._have_warm = False
         self._t_prev = None
+        self._t_warm = None
         self._plan_u = None
 
     # ---------------------------------------------------------------- helpers
@@ -989,6 +991,46 @@ class RobustNMPC:
             xx = np.asarray(x, dtype=float).reshape(-1)
             return self._fallback_result(xx, t_s, t0, SolveStatus.FAILED, repr(exc))
 
+    def prepare(self, x_next: np.ndarray, t_next_s: float) -> bool:
+        """Advance-step warm start, for the time between two solves: solve P from
+        ``x_next`` (7,), the state the last plan predicts for ``t_next_s`` (s, the next
+        sampling instant), so that the solve at ``t_next_s`` starts from the solution of a
+        neighbouring problem (x_0 off by the prediction error only), not from the plan
+        shifted one stage. That solve then needs fewer SQP iterations where it counts, on
+        the path from frame to setpoint, and still converges to the same tolerance: its
+        answer is its own, not this one.
+
+        One attempt of the primary solver from the shifted plan; True when it converged.
+        Otherwise the warm start stays the shifted plan. Neither the plan the fallback flies
+        nor its time change. Never raises."""
+        try:
+            return self._prepare(np.asarray(x_next, dtype=float).reshape(-1), float(t_next_s))
+        except Exception:
+            log.exception("NMPC prepare raised; the next solve starts cold")
+            self._have_warm = False
+            return False
+
+    def _prepare(self, x: np.ndarray, t_next_s: float) -> bool:
+        steps = self._steps_since(t_next_s, self._t_warm)
+        if self.config.solver.rti or not self._have_warm or not 1 <= steps <= self.layout.n:
+            return False
+        if x.size != NX or not np.abs(x).max() <= MAX_STATE:
+            return False
+        if self.config.dual_mode and self._terminal_value(x) <= self._eps2:
+            return False  # the next step is the local law's: nothing to solve
+        src = self._warm_src
+        saved = {key: src.res[key].copy() for key in SHIFTED}
+        self._shift_warm_start(steps)
+        self.backend.args["p"][:] = x
+        ok, _, _ = self.backend.run()
+        if ok:
+            self._warm_src = self.backend
+            self._t_warm = t_next_s
+            return True
+        for key, arr in saved.items():
+            src.res[key][:] = arr
+        return False
+
     def _fallback_result(
         self,
         x: np.ndarray,
@@ -1002,7 +1044,7 @@ class RobustNMPC:
         """The answer when no plan is usable: the last plan's next input, else K (x - xr)
         saturated (zero for a state that is not a finite (7,))."""
         self._have_warm = False
-        steps = self._steps_since_last(t_s)
+        steps = self._steps_since(t_s, self._t_prev)
         self._t_prev = t_s
         u, kind = self._fallback(x if x.size == NX else np.full(NX, np.nan), steps)
         return SolveResult(
@@ -1020,11 +1062,11 @@ class RobustNMPC:
             t_s=t_s,
         )
 
-    def _steps_since_last(self, t_s: float | None) -> int:
-        """Sampling intervals since the previous call (1 when times are not given)."""
-        if t_s is None or self._t_prev is None:
+    def _steps_since(self, t_s: float | None, then_s: float | None) -> int:
+        """Sampling intervals from ``then_s`` to ``t_s`` (1 when a time is not given)."""
+        if t_s is None or then_s is None:
             return 1
-        return round((t_s - self._t_prev) / self.config.delta_s)
+        return round((t_s - then_s) / self.config.delta_s)
 
     def _solve(self, x: np.ndarray, t_s: float | None, t0: float) -> SolveResult:
         # One reduction: NaN fails the comparison, inf exceeds the bound.
@@ -1048,15 +1090,16 @@ class RobustNMPC:
                 used_fallback=False,
                 t_s=t_s,
             )
-        steps = self._steps_since_last(t_s)
+        steps = self._steps_since(t_s, self._t_warm)
         warm = self._have_warm and 0 <= steps <= self.layout.n
         guess = self.backend.args
         if warm:
             if steps > 0:
                 self._shift_warm_start(steps)
             else:
-                # Same instant again: the last solution is the best guess as it is.
-                guess["x0"][:] = self._warm_src.res["x"]
+                # Same instant again, or prepared for it: the last solution as it is.
+                for key, dst in SHIFTED.items():
+                    guess[dst][:] = self._warm_src.res[key]
         else:
             self._cold_start(x)
         # Attempts: the primary from the guess, the primary from the local law's rollout (a
@@ -1098,7 +1141,7 @@ class RobustNMPC:
         else:
             w, cost = backend.res["x"], math.nan
         if usable:
-            self._t_prev = t_s
+            self._t_prev = self._t_warm = t_s
             xs, us = self._unpack(w, x)
             # np.minimum/maximum: np.clip costs several microseconds on a (4,) array.
             u = np.minimum(np.maximum(us[0], -self.u_max), self.u_max)

@@ -221,3 +221,79 @@ def test_the_ipopt_rescue_answers_when_every_sqp_attempt_fails(paper_config, des
     a = with_rescue.solve(S0)
     assert a.status == SolveStatus.SOLVED and not a.used_fallback and a.solver == "ipopt"
     np.testing.assert_allclose(a.u, ref.solve(S0).u, atol=1e-6)
+
+
+def test_prepare_warms_the_next_solve_and_keeps_its_answer(paper_config, design) -> None:
+    plain = RobustNMPC(paper_config, design)
+    prepared = RobustNMPC(paper_config, design)
+    iters: dict[str, list[int]] = {"plain": [], "prepared": []}
+    outcomes: list[bool] = []
+
+    def controller(x: np.ndarray, t: float):
+        ref = plain.solve(x, t)
+        res = prepared.solve(x, t)
+        # Converged from either guess: the same input.
+        np.testing.assert_allclose(res.u, ref.u, atol=1e-6)
+        if res.status == SolveStatus.SOLVED:
+            iters["plain"].append(ref.iterations)
+            iters["prepared"].append(res.iterations)
+        if res.x_pred is not None:
+            outcomes.append(prepared.prepare(res.x_pred[1], t + 0.1))
+        return ref
+
+    cl.simulate(
+        controller,
+        S0,
+        steps=40,
+        delta_s=0.1,
+        z_star=1.0,
+        x_max=paper_config.bounds.x_max,
+        disturbance=cl.random_ball(paper_config.w_bar, 3, hold_s=0.05),
+    )
+    assert sum(outcomes) >= 0.8 * len(iters["prepared"])
+    # The prepared solve starts from the solution for a state off by the disturbance only.
+    assert np.mean(iters["prepared"]) < 0.9 * np.mean(iters["plain"])
+
+
+def test_prepare_changes_neither_the_fallback_plan_nor_a_failed_warm_start(
+    paper_config, design
+) -> None:
+    nmpc = RobustNMPC(paper_config, design)
+    twin = RobustNMPC(paper_config, design)
+    first = nmpc.solve(S0, t_s=0.0)
+    twin.solve(S0, t_s=0.0)
+    # A prepare that fails (its iterate garbage) leaves the shifted plan as the warm start.
+    run = nmpc.backend.run
+
+    def failing() -> tuple[bool, str, int]:
+        nmpc.backend.res["x"][:] = np.nan
+        nmpc.backend.res["lam_g"][:] = np.nan
+        return False, "forced failure", 15
+
+    nmpc.backend.run = failing
+    assert not nmpc.prepare(first.x_pred[1], 0.1)
+    nmpc.backend.run = run
+    x1 = first.x_pred[1] + 0.01
+    a, b = nmpc.solve(x1, t_s=0.1), twin.solve(x1, t_s=0.1)
+    assert a.iterations == b.iterations
+    np.testing.assert_allclose(a.u, b.u, atol=1e-12)
+    # A prepared warm start is for its instant; the fallback still flies the plan's next input.
+    assert nmpc.prepare(a.x_pred[1], 0.2)
+    for backend in (nmpc.backend, nmpc.backup, nmpc.rescue):
+        backend.args["lbg"][0] = 1.0  # lbg > ubg: no solver answers
+    res = nmpc.solve(a.x_pred[1], t_s=0.2)
+    assert res.used_fallback and res.fallback == "shifted_plan"
+    np.testing.assert_allclose(res.u, a.u_pred[1])
+
+
+def test_prepare_refuses_what_it_cannot_warm(paper_nmpc, design) -> None:
+    paper_nmpc.reset()
+    assert not paper_nmpc.prepare(S0, 0.1)  # no plan yet
+    first = paper_nmpc.solve(S0, t_s=0.0)
+    assert not paper_nmpc.prepare(np.full(7, np.nan), 0.1)
+    assert not paper_nmpc.prepare(first.x_pred[1], 5.0)  # beyond the horizon
+    inside = X_REF.copy()
+    inside[0] = 0.01
+    assert design.in_terminal_set(inside)
+    assert not paper_nmpc.prepare(inside, 0.1)  # dual mode: the local law's step
+    assert paper_nmpc.prepare(first.x_pred[1], 0.1)

@@ -39,3 +39,6 @@ def test_paper_scenario_converges_inside_the_bounds(tmp_path: Path, mode: str):
     assert v.final_pose_error_m < 0.10
     assert v.final_yaw_error_rad < 0.05
     assert_converged_safely(res)
+    # Between frames the worker prepared the next solve (RobustNMPC.prepare) nearly always.
+    c = res.companion
+    assert c["prepared"] >= 0.7 * c["solves"], c
