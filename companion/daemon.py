@@ -82,6 +82,14 @@ def _percentile(values: list[float], q: float) -> float:
     return float(np.percentile(values, q)) if values else math.nan
 
 
+# The stages of a frame's latency, in the order a frame passes them (autopilot clock): camera
+# (capture to the frame in the companion's loop: exposure, encoding, transport, and decoding
+# where the source decodes), vision (decoding if not done, detection, moments, two hand-offs),
+# wait (features to the tick that uses them), solve (the tick: prediction, the NMPC solve and
+# its two hand-offs) and send (the setpoint built and written to the link).
+LATENCY_STAGES = ("camera", "vision", "wait", "solve", "send")
+
+
 @dataclasses.dataclass
 class Stats:
     frames: int = 0
@@ -94,6 +102,9 @@ class Stats:
     fallbacks: int = 0
     solve_ms: list[float] = dataclasses.field(default_factory=list)
     latency_ms: list[float] = dataclasses.field(default_factory=list)
+    stage_ms: dict[str, list[float]] = dataclasses.field(
+        default_factory=lambda: {name: [] for name in LATENCY_STAGES}
+    )
 
     def summary(self) -> dict[str, Any]:
         return {
@@ -109,6 +120,13 @@ class Stats:
             "solve_ms_p99": round(_percentile(self.solve_ms, 99), 4),
             "latency_ms_median": round(_percentile(self.latency_ms, 50), 3),
             "latency_ms_p99": round(_percentile(self.latency_ms, 99), 3),
+            "latency_stages_ms": {
+                name: {
+                    "median": round(_percentile(v, 50), 3),
+                    "p99": round(_percentile(v, 99), 3),
+                }
+                for name, v in self.stage_ms.items()
+            },
         }
 
 
@@ -156,6 +174,10 @@ class Companion:
         self._engaged = profile.supervisor.auto  # a GCS start/stop command changes it
         self._tasks: set[asyncio.Task[Any]] = set()
         self._pending_latency: int | None = None  # capture time of the features being sent
+        # Autopilot times (us) of the newest features: received, features ready; and of the
+        # tick whose setpoint is being sent: capture, received, features, tick, solved.
+        self._feature_marks: tuple[int | None, int | None] = (None, None)
+        self._pending_marks: tuple[int | None, ...] = ()
         self._tick_on_frame = False  # the running tick was triggered by a new frame
         self._last_solved_frame = -1
         self._last_report_us = -(10**12)
@@ -272,6 +294,7 @@ class Companion:
             except (FrameSourceError, StopAsyncIteration) as exc:
                 log.error("frame source ended: %s", exc)
                 return
+            received_us = self.link.autopilot_time_us()
             st = self.stats
             st.frames += 1
             if self._last_frame_number is not None and frame.number > self._last_frame_number + 1:
@@ -289,6 +312,7 @@ class Companion:
             if result.ok:
                 st.frames_valid += 1
                 self._feature = result
+                self._feature_marks = (received_us, self.link.autopilot_time_us())
                 self._new_feature = True
                 self._feature_event.set()
             else:
@@ -441,6 +465,7 @@ class Companion:
                 x, self._last_u, a_now, tau, sv.actuation_delay_s, z, v_age_s, jerk, tau2
             )
         result, late = await self._solve(x, now_us)
+        solved_us = self.link.autopilot_time_us()
         if result is not None:
             st_ = self.stats
             st_.solves += 1
@@ -464,6 +489,7 @@ class Companion:
         # transition (the first servo tick) flies the last features but waited for no frame.
         if self._tick_on_frame and feat.frame_number != self._last_solved_frame:
             self._pending_latency = feat.capture_time_us
+            self._pending_marks = (feat.capture_time_us, *self._feature_marks, now_us, solved_us)
             self._last_solved_frame = feat.frame_number
         self.link.set_setpoint(sp)
         self._plan_gen += 1
@@ -630,6 +656,10 @@ class Companion:
         if self._pending_latency is not None and sent.autopilot_us is not None:
             self.stats.latency_ms.append((sent.autopilot_us - self._pending_latency) / 1e3)
             self._pending_latency = None
+            marks = (*self._pending_marks, sent.autopilot_us)
+            if len(marks) == len(LATENCY_STAGES) + 1 and None not in marks:
+                for name, (a, b) in zip(LATENCY_STAGES, itertools.pairwise(marks), strict=True):
+                    self.stats.stage_ms[name].append((b - a) / 1e3)
 
     def _log_row(self, row: dict[str, Any], obs: Observation) -> None:
         if self.flight_log is None:
@@ -669,7 +699,8 @@ class Companion:
         if self.log_dir is not None:
             # The file also keeps every frame's latency (benchmarks pool them over flights).
             samples = [round(v, 3) for v in self.stats.latency_ms]
-            full = summary | {"latency_ms_samples": samples}
+            stages = {k: [round(v, 3) for v in vs] for k, vs in self.stats.stage_ms.items()}
+            full = summary | {"latency_ms_samples": samples, "latency_stage_samples": stages}
             (self.log_dir / "companion_summary.json").write_text(json.dumps(full, indent=1))
 
 

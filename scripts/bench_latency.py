@@ -7,7 +7,9 @@ frame, the autopilot time the setpoint was stamped with when it left the socket 
 frame's capture time. A flight gives about 60 such frames, so one flight's "p99" is its
 largest sample or two: the figures are taken over every frame of every flight pooled (the
 per-flight table shows the spread). CPU share is the companion's process CPU time over wall
-time while servoing (the largest of the flights). Last line: JSON with ``latency_ms_median``,
+time while servoing (the largest of the flights). A second table splits the latency into the
+companion's stages (``LATENCY_STAGES`` of companion/daemon.py: camera, vision, wait, solve,
+send), pooled the same way. Last line: JSON with ``latency_ms_median``,
 ``latency_ms_p99`` (pooled), ``cpu_share``, ``frames``.
 """
 
@@ -35,6 +37,7 @@ def main() -> int:
         f"{'CPU share':>11}{'solve ms':>10}"
     )
     pooled: list[float] = []
+    stages: dict[str, list[float]] = {}
     shares: list[float] = []
     for i in range(args.flights):
         out = args.out / f"flight{i}"
@@ -52,6 +55,8 @@ def main() -> int:
             print(f"{i:<8}  no latency samples (see {out})")
             continue
         pooled += lat.tolist()
+        for name, values in c.get("latency_stage_samples", {}).items():
+            stages.setdefault(name, []).extend(values)
         print(
             f"{i:<8}{lat.size:>8}{np.median(lat):>11.2f}{np.percentile(lat, 99):>9.2f}"
             f"{lat.max():>9.2f}{share!s:>11}{c.get('solve_ms_median')!s:>10}"
@@ -65,6 +70,15 @@ def main() -> int:
         f"pooled  {lat.size:>8}{med:>11.2f}{p99:>9.2f}{lat.max():>9.2f}\n"
         "goal: p99 <= 10 ms at 648x486 (SITL at real time, 10 Hz frames)"
     )
+    # Each stage's own percentiles: the tail of the sum is not the sum of the tails.
+    print(f"\n{'stage':<8}{'frames':>8}{'median ms':>11}{'p90 ms':>9}{'p99 ms':>9}")
+    for name, values in stages.items():
+        v = np.asarray(values)
+        if v.size:
+            print(
+                f"{name:<8}{v.size:>8}{np.median(v):>11.2f}{np.percentile(v, 90):>9.2f}"
+                f"{np.percentile(v, 99):>9.2f}"
+            )
     result = {
         "latency_ms_median": round(med, 3),
         "latency_ms_p99": round(p99, 3),

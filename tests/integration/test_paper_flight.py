@@ -9,8 +9,10 @@ target point inside the image throughout (attitude output; see below for velocit
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 from flightcheck import assert_converged_safely
 from flightlib import derived_profile, fly
@@ -42,3 +44,9 @@ def test_paper_scenario_converges_inside_the_bounds(tmp_path: Path, mode: str):
     # Between frames the worker prepared the next solve (RobustNMPC.prepare) nearly always.
     c = res.companion
     assert c["prepared"] >= 0.7 * c["solves"], c
+    # Every frame's latency splits into its stages (companion/daemon.py LATENCY_STAGES).
+    full = json.loads((tmp_path / "companion_summary.json").read_text())
+    lat, stages = full["latency_ms_samples"], full["latency_stage_samples"]
+    assert len(lat) >= 30 and all(len(v) == len(lat) for v in stages.values()), stages
+    np.testing.assert_allclose(np.sum(list(stages.values()), axis=0), lat, atol=0.02)
+    assert np.median(stages["vision"]) > 0 and np.median(stages["solve"]) > 0
