@@ -9,8 +9,15 @@ largest sample or two: the figures are taken over every frame of every flight po
 per-flight table shows the spread). CPU share is the companion's process CPU time over wall
 time while servoing (the largest of the flights). A second table splits the latency into the
 companion's stages (``LATENCY_STAGES`` of companion/daemon.py: camera, vision, wait, solve,
-send), pooled the same way. Last line: JSON with ``latency_ms_median``,
-``latency_ms_p99`` (pooled), ``cpu_share``, ``frames``.
+send), pooled the same way.
+
+``--compare KEY=VALUE`` (a dotted profile key, e.g. ``servo.prepare_next_solve=false``) flies
+every flight twice, as the profile is and with the change, alternating which goes first: on a
+shared machine whose speed drifts by tens of percent between runs, only flights interleaved
+like this compare two settings.
+
+Last line: JSON with ``latency_ms_median``, ``latency_ms_p99`` (pooled), ``cpu_share``,
+``frames`` for the profile as it is (and under ``compare`` the same for the changed one).
 """
 
 from __future__ import annotations
@@ -18,12 +25,55 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from flightlib import PROFILE, ROOT, fly
+from flightlib import PROFILE, ROOT, derived_profile, fly
+
+
+@dataclass
+class Pool:
+    """Every frame's latency and stages over the flights of one setting."""
+
+    name: str
+    latency: list[float] = field(default_factory=list)
+    stages: dict[str, list[float]] = field(default_factory=dict)
+    shares: list[float] = field(default_factory=list)
+
+    def add(self, flight: int, out: Path) -> None:
+        path = out / "companion_summary.json"
+        if not path.exists():
+            print(f"{self.name:<10}{flight:<8}  no companion summary (see {out})")
+            return
+        c = json.loads(path.read_text())
+        lat = np.asarray(c.get("latency_ms_samples", []), dtype=float)
+        share = c.get("servo_cpu_share")
+        if share is not None:
+            self.shares.append(float(share))
+        if lat.size == 0:
+            print(f"{self.name:<10}{flight:<8}  no latency samples (see {out})")
+            return
+        self.latency += lat.tolist()
+        for stage, values in c.get("latency_stage_samples", {}).items():
+            self.stages.setdefault(stage, []).extend(values)
+        print(
+            f"{self.name:<10}{flight:<8}{lat.size:>8}{np.median(lat):>11.2f}"
+            f"{np.percentile(lat, 99):>9.2f}{lat.max():>9.2f}{share!s:>11}"
+            f"{c.get('solve_ms_median')!s:>10}"
+        )
+
+    def result(self) -> dict[str, float | int | None]:
+        lat = np.asarray(self.latency)
+        return {
+            "latency_ms_median": round(float(np.median(lat)), 3),
+            "latency_ms_p99": round(float(np.percentile(lat, 99)), 3),
+            "cpu_share": max(self.shares) if self.shares else None,
+            "frames": int(lat.size),
+        }
 
 
 def main() -> int:
@@ -31,60 +81,48 @@ def main() -> int:
     ap.add_argument("--out", type=Path, default=ROOT / "out" / "bench_latency")
     ap.add_argument("--flights", type=int, default=6)
     ap.add_argument("--profile", type=Path, default=PROFILE, help="companion and SITL profile")
+    ap.add_argument("--compare", metavar="KEY=VALUE", help="also fly with this profile change")
     args = ap.parse_args()
+    variants: list[tuple[Pool, dict[str, object] | None]] = [(Pool("profile"), None)]
+    if args.compare:
+        key, sep, value = args.compare.partition("=")
+        if not sep or not key:
+            ap.error("--compare takes KEY=VALUE, e.g. servo.prepare_next_solve=false")
+        variants.append((Pool(args.compare), {key: yaml.safe_load(value)}))
     print(
-        f"{'flight':<8}{'frames':>8}{'median ms':>11}{'p99 ms':>9}{'max ms':>9}"
+        f"{'setting':<10}{'flight':<8}{'frames':>8}{'median ms':>11}{'p99 ms':>9}{'max ms':>9}"
         f"{'CPU share':>11}{'solve ms':>10}"
     )
-    pooled: list[float] = []
-    stages: dict[str, list[float]] = {}
-    shares: list[float] = []
     for i in range(args.flights):
-        out = args.out / f"flight{i}"
-        fly(out, speed=1.0, timeout_s=120, profile=args.profile)
-        path = out / "companion_summary.json"
-        if not path.exists():
-            print(f"{i:<8}  no companion summary (see {out})")
-            continue
-        c = json.loads(path.read_text())
-        lat = np.asarray(c.get("latency_ms_samples", []), dtype=float)
-        share = c.get("servo_cpu_share")
-        if share is not None:
-            shares.append(float(share))
-        if lat.size == 0:
-            print(f"{i:<8}  no latency samples (see {out})")
-            continue
-        pooled += lat.tolist()
-        for name, values in c.get("latency_stage_samples", {}).items():
-            stages.setdefault(name, []).extend(values)
-        print(
-            f"{i:<8}{lat.size:>8}{np.median(lat):>11.2f}{np.percentile(lat, 99):>9.2f}"
-            f"{lat.max():>9.2f}{share!s:>11}{c.get('solve_ms_median')!s:>10}"
-        )
-    if not pooled:
+        for pool, change in variants[i % 2 :] + variants[: i % 2]:
+            out = args.out / f"flight{i}" if change is None else args.out / f"flight{i}_compare"
+            profile = args.profile if change is None else derived_profile(out, change, args.profile)
+            fly(out, speed=1.0, timeout_s=120, profile=profile)
+            pool.add(i, out)
+    if any(not pool.latency for pool, _ in variants):
         print(json.dumps({"latency_ms_median": None, "latency_ms_p99": None, "cpu_share": None}))
         return 1
-    lat = np.asarray(pooled)
-    med, p99 = float(np.median(lat)), float(np.percentile(lat, 99))
-    print(
-        f"pooled  {lat.size:>8}{med:>11.2f}{p99:>9.2f}{lat.max():>9.2f}\n"
-        "goal: p99 <= 10 ms at 648x486 (SITL at real time, 10 Hz frames)"
-    )
+    print()
+    for pool, _ in variants:
+        r = pool.result()
+        print(
+            f"pooled {pool.name}: {r['frames']} frames, median {r['latency_ms_median']:.2f} ms, "
+            f"p99 {r['latency_ms_p99']:.2f} ms, max {max(pool.latency):.2f} ms"
+        )
+    print("goal: p99 <= 10 ms at 648x486 (SITL at real time, 10 Hz frames)")
     # Each stage's own percentiles: the tail of the sum is not the sum of the tails.
-    print(f"\n{'stage':<8}{'frames':>8}{'median ms':>11}{'p90 ms':>9}{'p99 ms':>9}")
-    for name, values in stages.items():
-        v = np.asarray(values)
-        if v.size:
-            print(
-                f"{name:<8}{v.size:>8}{np.median(v):>11.2f}{np.percentile(v, 90):>9.2f}"
-                f"{np.percentile(v, 99):>9.2f}"
-            )
-    result = {
-        "latency_ms_median": round(med, 3),
-        "latency_ms_p99": round(p99, 3),
-        "cpu_share": max(shares) if shares else None,
-        "frames": int(lat.size),
-    }
+    print(f"\n{'setting':<10}{'stage':<8}{'frames':>8}{'median ms':>11}{'p90 ms':>9}{'p99 ms':>9}")
+    for pool, _ in variants:
+        for stage, values in pool.stages.items():
+            v = np.asarray(values)
+            if v.size:
+                print(
+                    f"{pool.name:<10}{stage:<8}{v.size:>8}{np.median(v):>11.2f}"
+                    f"{np.percentile(v, 90):>9.2f}{np.percentile(v, 99):>9.2f}"
+                )
+    result = variants[0][0].result()
+    if len(variants) > 1:
+        result["compare"] = {"change": args.compare, **variants[1][0].result()}
     print(json.dumps(result))
     return 0
 
