@@ -88,7 +88,8 @@ def main() -> int:
         key, sep, value = args.compare.partition("=")
         if not sep or not key:
             ap.error("--compare takes KEY=VALUE, e.g. servo.prepare_next_solve=false")
-        variants.append((Pool(args.compare), {key: yaml.safe_load(value)}))
+        variants.append((Pool("compare"), {key: yaml.safe_load(value)}))
+        print(f"compare: {args.compare} (YAML: {yaml.safe_load(value)!r})")
     print(
         f"{'setting':<10}{'flight':<8}{'frames':>8}{'median ms':>11}{'p99 ms':>9}{'max ms':>9}"
         f"{'CPU share':>11}{'solve ms':>10}"
