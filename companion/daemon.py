@@ -98,7 +98,7 @@ class Stats:
     rejected: dict[str, int] = dataclasses.field(default_factory=dict)
     solves: int = 0
     late_solves: int = 0
-    prepared: int = 0  # solves whose warm start a preparation between frames made
+    prepared: int = 0  # preparations between frames that converged (next solve starts there)
     fallbacks: int = 0
     solve_ms: list[float] = dataclasses.field(default_factory=list)
     latency_ms: list[float] = dataclasses.field(default_factory=list)

@@ -88,8 +88,9 @@ def main() -> int:
         key, sep, value = args.compare.partition("=")
         if not sep or not key:
             ap.error("--compare takes KEY=VALUE, e.g. servo.prepare_next_solve=false")
-        variants.append((Pool("compare"), {key: yaml.safe_load(value)}))
-        print(f"compare: {args.compare} (YAML: {yaml.safe_load(value)!r})")
+        parsed = yaml.safe_load(value)  # as the profile reads it: "1e-6" is a string there
+        variants.append((Pool("compare"), {key: parsed}))
+        print(f"compare: {key} = {parsed!r}")
     print(
         f"{'setting':<10}{'flight':<8}{'frames':>8}{'median ms':>11}{'p99 ms':>9}{'max ms':>9}"
         f"{'CPU share':>11}{'solve ms':>10}"
