@@ -9,6 +9,7 @@ target point inside the image throughout (attitude output; see below for velocit
 
 from __future__ import annotations
 
+import csv
 import json
 from pathlib import Path
 
@@ -41,9 +42,12 @@ def test_paper_scenario_converges_inside_the_bounds(tmp_path: Path, mode: str):
     assert v.final_pose_error_m < 0.10
     assert v.final_yaw_error_rad < 0.05
     assert_converged_safely(res)
-    # Between frames the worker prepared the next solve (RobustNMPC.prepare) nearly always.
+    # Between frames the worker prepared the next solve (RobustNMPC.prepare) after nearly
+    # every solve (not after the dual mode's local-law steps, which need none).
     c = res.companion
-    assert c["prepared"] >= 0.7 * c["solves"], c
+    with (tmp_path / "flight.csv").open() as f:
+        solved = sum(row["status"] == "solved" for row in csv.DictReader(f))
+    assert solved >= 30 and c["prepared"] >= 0.8 * solved, (solved, c)
     # Every frame's latency splits into its stages (companion/daemon.py LATENCY_STAGES).
     full = json.loads((tmp_path / "companion_summary.json").read_text())
     lat, stages = full["latency_ms_samples"], full["latency_stage_samples"]
