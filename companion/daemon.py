@@ -173,11 +173,11 @@ class Companion:
         self._stop = False
         self._engaged = profile.supervisor.auto  # a GCS start/stop command changes it
         self._tasks: set[asyncio.Task[Any]] = set()
-        self._pending_latency: int | None = None  # capture time of the features being sent
         # Autopilot times (us) of the newest features: received, features ready; and of the
-        # tick whose setpoint is being sent: capture, received, features, tick, solved.
+        # tick whose setpoint is being sent: capture, received, features, tick, solved (None
+        # when no new frame's setpoint is pending).
         self._feature_marks: tuple[int | None, int | None] = (None, None)
-        self._pending_marks: tuple[int | None, ...] = ()
+        self._pending_marks: tuple[int | None, ...] | None = None
         self._tick_on_frame = False  # the running tick was triggered by a new frame
         self._last_solved_frame = -1
         self._last_report_us = -(10**12)
@@ -488,7 +488,6 @@ class Companion:
         # Latency is that of a tick a new frame triggered; a tick on the deadline or at a
         # transition (the first servo tick) flies the last features but waited for no frame.
         if self._tick_on_frame and feat.frame_number != self._last_solved_frame:
-            self._pending_latency = feat.capture_time_us
             self._pending_marks = (feat.capture_time_us, *self._feature_marks, now_us, solved_us)
             self._last_solved_frame = feat.frame_number
         self.link.set_setpoint(sp)
@@ -653,10 +652,12 @@ class Companion:
             self.link.send_named_value_float(name, float(value))
 
     def _on_setpoint_sent(self, sent: SentSetpoint) -> None:
-        if self._pending_latency is not None and sent.autopilot_us is not None:
-            self.stats.latency_ms.append((sent.autopilot_us - self._pending_latency) / 1e3)
-            self._pending_latency = None
+        if self._pending_marks is not None and sent.autopilot_us is not None:
             marks = (*self._pending_marks, sent.autopilot_us)
+            self._pending_marks = None
+            capture_us = marks[0]
+            assert capture_us is not None  # a frame's own stamp
+            self.stats.latency_ms.append((sent.autopilot_us - capture_us) / 1e3)
             if len(marks) == len(LATENCY_STAGES) + 1 and None not in marks:
                 for name, (a, b) in zip(LATENCY_STAGES, itertools.pairwise(marks), strict=True):
                     self.stats.stage_ms[name].append((b - a) / 1e3)

@@ -36,8 +36,9 @@ def displacement_ned(
         tail.append(sample)
         if sample[0] <= t0_us:
             break
-    t = np.array([s[0] for s in reversed(tail)], dtype=float)
-    v = np.array([s[1] for s in reversed(tail)], dtype=float)
+    tail.reverse()
+    t = np.array([s[0] for s in tail], dtype=float)
+    v = np.array([s[1] for s in tail], dtype=float)
     inner = (t > t0_us) & (t < t1_us)
     knots = np.concatenate([[t0_us], t[inner], [t1_us]])
     vel = np.column_stack([np.interp(knots, t, v[:, i]) for i in range(3)])

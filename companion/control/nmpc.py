@@ -827,7 +827,7 @@ class RobustNMPC:
                 if spare is None:
                     continue
                 self._cold_start(x)
-                for key in ("x0", "lam_x0", "lam_g0"):
+                for key in SHIFTED.values():
                     spare.args[key][:] = self.backend.args[key]
                 spare.args["p"][:] = x
                 spare.run()
@@ -1014,7 +1014,7 @@ class RobustNMPC:
         steps = self._steps_since(t_next_s, self._t_warm)
         if self.config.solver.rti or not self._have_warm or not 1 <= steps <= self.layout.n:
             return False
-        if x.size != NX or not np.abs(x).max() <= MAX_STATE:
+        if not self._is_state(x):
             return False
         if self.config.dual_mode and self._terminal_value(x) <= self._eps2:
             return False  # the next step is the local law's: nothing to solve
@@ -1068,9 +1068,14 @@ class RobustNMPC:
             return 1
         return round((t_s - then_s) / self.config.delta_s)
 
-    def _solve(self, x: np.ndarray, t_s: float | None, t0: float) -> SolveResult:
+    @staticmethod
+    def _is_state(x: np.ndarray) -> bool:
+        """``x`` is a finite (7,) state within MAX_STATE."""
         # One reduction: NaN fails the comparison, inf exceeds the bound.
-        if x.size != NX or not np.abs(x).max() <= MAX_STATE:
+        return x.size == NX and bool(np.abs(x).max() <= MAX_STATE)
+
+    def _solve(self, x: np.ndarray, t_s: float | None, t0: float) -> SolveResult:
+        if not self._is_state(x):
             status = SolveStatus.INVALID_INPUT
             return self._fallback_result(x, t_s, t0, status, "state not finite or not (7,)")
         inside = self._terminal_value(x) <= self._eps2
@@ -1118,7 +1123,7 @@ class RobustNMPC:
                 self._cold_start(x)
             a = backend.args
             if backend is not self.backend:
-                for key in ("x0", "lam_x0", "lam_g0"):
+                for key in SHIFTED.values():
                     a[key][:] = guess[key]
             a["p"][:] = x
             ok, status_text, more = backend.run()
