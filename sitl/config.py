@@ -134,8 +134,11 @@ class CameraConfig:
     noise_std: float = field(default=2.0, metadata=non_negative())  # grey levels
     blur_sigma_px: float = field(default=0.0, metadata=non_negative())
     ground_texture: bool = True
+    # 80, not 90: encode 0.56 against 0.69 ms and the companion's decode 0.53 against 0.84 ms
+    # a 648x486 frame (on the latency's path), the same detected centres (0.041 against
+    # 0.041 px rms on rendered frames), a 28 instead of 48 KB datagram.
     jpeg_quality: int = field(
-        default=90, metadata=check(lambda v: 1 <= v <= 100, "must be in [1, 100]")
+        default=80, metadata=check(lambda v: 1 <= v <= 100, "must be in [1, 100]")
     )
     colour: bool = False  # stream BGR JPEG (the grey render in 3 channels); else greyscale
     frame_host: str = "127.0.0.1"
