@@ -35,6 +35,7 @@ from companion.link.config import with_instance
 from companion.link.errors import LinkError, ProfileMismatchError
 from companion.link.factory import make_link
 from companion.link.interface import SentSetpoint
+from companion.link.modes import FlightMode
 from companion.link.setpoints import Setpoint, climb_velocity, hold_velocity
 from companion.profile import Profile
 from companion.rotations import roll_pitch_of, yaw_of
@@ -422,10 +423,14 @@ class Companion:
         self._spawn(run(), what)
 
     async def _hand_back(self, land: bool) -> None:
+        was = self.link.state.mode
         try:
-            await (self.link.land() if land else self.link.hold())
+            found = await self.link.hand_back(land)
         finally:
             self.link.stop_streaming()
+        # Only a vehicle believed in OFFBOARD was taken; one still priming never was ours.
+        if found is not None and was is FlightMode.OFFBOARD:
+            self.supervisor.left_offboard(self.link.autopilot_time_us() or 0, found)
 
     def _hold_setpoint(self) -> Setpoint:
         """Zero velocity, whatever the output mode: a level attitude would keep the vehicle

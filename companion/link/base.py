@@ -136,6 +136,33 @@ class TelemetryWaits(VehicleLink):
                 f"no HEARTBEAT within {self.cfg.mode_timeout_s:g} s after {what}"
             ) from None
 
+    async def hand_back(self, land: bool = False) -> FlightMode | None:
+        # The last HEARTBEAT can be a period old (0.2 s at 5 Hz, 1 s at PX4's default): a
+        # pilot who left OFFBOARD within it would have their mode replaced by our HOLD or
+        # LAND. Decide on one the autopilot sent after now instead: the first HEARTBEAT
+        # behind a message stamped now or later (one link keeps the autopilot's order), not
+        # merely the next one read, which may have waited in the socket since before.
+        since = time.monotonic()
+        now_us = self.autopilot_time_us()
+        s = self._state
+        try:
+            if now_us is not None:
+                await self._wait_for(
+                    lambda: (s.last_telemetry_us or -1) >= now_us, self.cfg.mode_timeout_s
+                )
+                since = s.last_telemetry_local_s or since
+        except TimeoutError:
+            raise ModeTimeoutError(
+                f"no telemetry within {self.cfg.mode_timeout_s:g} s to hand back on"
+            ) from None
+        await self._heartbeat_after(since, "the hand-back was decided")
+        mode = s.mode
+        if mode is not FlightMode.OFFBOARD:
+            log.warning("vehicle in %s, not OFFBOARD: no hand-back command", s.mode_label)
+            return mode
+        await (self.land() if land else self.hold())
+        return None
+
     async def sleep_autopilot(self, seconds: float) -> None:
         """Sleep ``seconds`` of the autopilot's clock (local time if it has none yet)."""
         start = self.autopilot_time_us()

@@ -66,6 +66,11 @@ class VehicleLink(abc.ABC):
         """Hover in place under the autopilot's own control (PX4 AUTO.LOITER)."""
 
     @abc.abstractmethod
+    async def hand_back(self, land: bool = False) -> FlightMode | None:
+        """:meth:`hold` (or :meth:`land`) if a HEARTBEAT received from now on still shows
+        OFFBOARD; else command nothing and return the mode it shows (someone else's)."""
+
+    @abc.abstractmethod
     async def set_mode(self, mode: FlightMode, wait: bool = True) -> None:
         """Request ``mode``; with ``wait`` also wait until the HEARTBEAT shows it."""
 

@@ -145,6 +145,13 @@ class Supervisor:
         elif self.state in (State.FINISHING, State.ABORTING, State.LINK_LOST, State.STOPPING):
             self._final_done = True
 
+    def left_offboard(self, t_us: int, mode: FlightMode) -> None:
+        """The vehicle was found in ``mode``, not OFFBOARD, just before a hand-back: someone
+        else took it, and it stays as they left it."""
+        self._pending = False
+        if self.state in (State.FINISHING, State.ABORTING, State.STOPPING):
+            self._go(t_us, State.PILOT_TOOK_OVER, f"vehicle left OFFBOARD ({mode.value})")
+
     def retry(self) -> None:
         """The asynchronous action failed but may be tried again (OFFBOARD refused once)."""
         self._pending = False

@@ -90,6 +90,25 @@ def test_target_lost_too_long_aborts(abort: str, expected: Action):
     assert d.sup.state == State.DONE
 
 
+def test_vehicle_found_out_of_offboard_at_the_hand_back_stays_with_the_pilot():
+    d = Driver(SupervisorConfig(auto=True, converged_dwell_s=0.3, on_converged="hold"))
+    fly_to_servo(d)
+    actions = [d.tick(feature_age_s=0.05, in_terminal_set=True) for _ in range(6)]
+    assert Action.HAND_BACK in actions and d.sup.state == State.FINISHING
+    # The last HEARTBEAT still said OFFBOARD; the one the hand-back waited for did not.
+    d.sup.left_offboard(d.t, FlightMode.POSITION)
+    d.sup.done()  # the hand-back coroutine returned (without commanding)
+    assert d.sup.state == State.PILOT_TOOK_OVER
+    later = [d.tick(mode=FlightMode.OFFBOARD) for _ in range(30)]
+    assert set(later) <= {Action.NONE, Action.EXIT}  # no command, no setpoint
+    assert d.sup.state == State.DONE and d.sup.exit_code == 0
+    # Outside a hand-back it changes nothing.
+    d2 = Driver(SupervisorConfig(auto=True))
+    fly_to_servo(d2)
+    d2.sup.left_offboard(d2.t, FlightMode.POSITION)
+    assert d2.sup.state == State.SERVOING
+
+
 def test_pilot_takeover_stops_commanding_and_never_takes_back():
     d = Driver(SupervisorConfig(auto=True))
     fly_to_servo(d)

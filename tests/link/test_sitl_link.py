@@ -370,6 +370,42 @@ def test_takeoff_offboard_velocity_attitude_and_failsafe(tmp_path):
         assert sum(line.count("COMMAND_ACK") for line in out.splitlines()) >= 4
 
 
+def test_hand_back_leaves_a_vehicle_the_gcs_just_took_in_the_gcs_mode():
+    """The hand-back decides on a HEARTBEAT sent after it was decided, not on the last one
+    read: a GCS that switched to POSCTL a moment before keeps POSCTL, no HOLD goes out."""
+
+    async def scenario(sitl):
+        link = MavlinkLink(link_config(sitl))
+        gcs = mavutil.mavlink_connection(
+            f"udpout:127.0.0.1:{18570 + sitl.instance}", source_system=250,
+            source_component=190, dialect="common",
+        )  # fmt: skip
+        try:
+            await link.connect()
+            await link.wait_healthy(5.0)
+            link.set_setpoint(VelocitySetpoint((0.0, 0.0, 0.0)))
+            await link.start_offboard()
+            handed = await link.hand_back()
+            after_ours = link.state.mode
+            await link.start_offboard()
+            gcs.mav.command_long_send(sitl.system_id, 1, 176, 0, 1, 3, 0, 0, 0, 0, 0)  # POSCTL
+            # Block the loop on purpose: the SITL switches and sends on, the link reads nothing.
+            time.sleep(0.1)  # noqa: ASYNC251
+            stale = link.state.mode
+            found = await link.hand_back()
+            await link.sleep_autopilot(1.0)
+            return handed, after_ours, stale, found, link.state.mode
+        finally:
+            gcs.close()
+            await link.close()
+
+    with running_sitl("--no-camera", scenario="paper", speed=SPEED) as sitl:
+        handed, after_ours, stale, found, mode = run(scenario(sitl))
+    assert handed is None and after_ours is FlightMode.HOLD  # ours while OFFBOARD: HOLD
+    assert stale is FlightMode.OFFBOARD  # what a decision on the last HEARTBEAT would see
+    assert found is FlightMode.POSITION and mode is FlightMode.POSITION
+
+
 def test_signing_unsigned_link_times_out_signed_link_arms(tmp_path):
     key_file = tmp_path / "key"
     key_file.write_text("ibvs test passphrase\n")
