@@ -114,7 +114,7 @@ control:
     max_iter: 15                  # bounded SQP iterations: a late solve is worse than a rougher one
   visibility:                     # keep the target in the *real* image (camera:, target: above)
     enabled: true
-    margin_px: 60                 # full-resolution px (15 px of the 648x486 stream)
+    margin_px: 60                 # full-resolution px (15 of the stream) beyond each disc's edge
     soft: true                    # a slack per step, exact L1 penalty: never infeasible
     slack_weight: 5000            # cost per px, ~90x the hard rows' largest multiplier
     level_margin_px: 150          # level-room rows: in view at level attitude, 150 px to spare

@@ -124,7 +124,9 @@ class VisibilityCamera:
     ``focal_length_m`` lambda and ``pixel_size_m`` give the focal length in pixels;
     ``sensor_px`` = (width, height) of the pixel grid the margin is counted on;
     ``principal_point_px`` = (cx, cy), null = the sensor centre. ``target_points_m`` are the
-    target points (m) in NED on the ground plane (x north, y east; z ignored), as in ``target:``.
+    target points (m) in NED on the ground plane (x north, y east; z ignored), as in ``target:``;
+    ``disc_radius_m`` the radius (m) of each point's disc (``target.disc_radius_m``, 0 for
+    points without extent).
     """
 
     focal_length_m: float = field(metadata=positive())
@@ -137,6 +139,7 @@ class VisibilityCamera:
         )
     )
     principal_point_px: tuple[float, float] | None = None
+    disc_radius_m: float = field(default=0.0, metadata=non_negative())
 
     @property
     def focal_px(self) -> float:
@@ -271,6 +274,8 @@ def _camera_from_profile(doc: dict[str, Any]) -> VisibilityCamera:
     if "points_m" not in tgt:
         raise ProfileError("target.points_m", "missing (needed by control.visibility)")
     picked["target_points_m"] = tgt["points_m"]
+    if "disc_radius_m" in tgt:
+        picked["disc_radius_m"] = tgt["disc_radius_m"]
     return build(VisibilityCamera, picked, "camera")
 
 

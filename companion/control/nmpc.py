@@ -184,7 +184,11 @@ class _Problem:
         if vis_cfg.enabled:
             if vis_cfg.camera is None:
                 raise ValueError("control.visibility.enabled needs the camera facts")
-            self.geometry = vis.image_geometry(vis_cfg.camera, desired_yaw, vis_cfg.margin_px)
+            # Whole discs: a disc cut by the image edge is a blob the detector rejects, and
+            # the loop then flies on old features (one in 98 campaign flights lost the view so).
+            self.geometry = vis.image_geometry(
+                vis_cfg.camera, desired_yaw, vis_cfg.margin_px, discs=True
+            )
             V = ca.Function(
                 "V",
                 [xs, us],

@@ -13,6 +13,8 @@ vehicle. Given a predicted state x (s dimensionless, V frame) and input u (h in 
 
 The constraint is written without division: ``x^c - a_hi z^c <= 0`` and ``a_lo z^c - x^c <= 0``
 with ``a = (edge - c)/f``, same for rows (metres, valid for ``z^c > 0``, i.e. target ahead).
+A point that is a disc of radius r is kept whole inside: its image reaches ``f r / z^c`` px
+beyond the centre (the tilt's foreshortening neglected), so each row gains ``+ r``.
 All functions use ``+ - * /`` and ``ns.sqrt`` so they run on numpy and CasADi alike.
 """
 
@@ -31,8 +33,9 @@ from companion.control.model import G
 @dataclass(frozen=True)
 class ImageGeometry:
     """Precomputed facts: target offsets ``d`` (n, 2) from the centroid in the virtual frame at
-    the desired yaw (m), their principal angle ``s4_star`` (rad), the focal length ``f_px`` and
-    the pixel window ``[lo, hi]`` allowed for columns and rows (margin already applied)."""
+    the desired yaw (m), their principal angle ``s4_star`` (rad), the focal length ``f_px``,
+    the pixel window ``[lo, hi]`` allowed for columns and rows (margin already applied) and
+    the radius (m) of the disc each point is, kept whole inside that window."""
 
     d: np.ndarray
     s4_star: float
@@ -40,6 +43,7 @@ class ImageGeometry:
     centre_px: tuple[float, float]
     col_window: tuple[float, float]
     row_window: tuple[float, float]
+    disc_radius_m: float = 0.0
 
     @property
     def n_points(self) -> int:
@@ -47,8 +51,10 @@ class ImageGeometry:
 
 
 def image_geometry(
-    camera: VisibilityCamera, desired_yaw_rad: float, margin_px: float
+    camera: VisibilityCamera, desired_yaw_rad: float, margin_px: float, discs: bool = False
 ) -> ImageGeometry:
+    """The window ``margin_px`` inside the sensor; with ``discs`` each point's whole disc
+    (``camera.disc_radius_m``) must lie in it, else only its centre."""
     pts = np.array([p[:2] for p in camera.target_points_m], dtype=float)
     rel = pts - pts.mean(axis=0)
     c, s = math.cos(desired_yaw_rad), math.sin(desired_yaw_rad)
@@ -66,6 +72,7 @@ def image_geometry(
         centre_px=camera.centre_px,
         col_window=(margin_px, w - margin_px),
         row_window=(margin_px, h - margin_px),
+        disc_radius_m=camera.disc_radius_m if discs else 0.0,
     )
 
 
@@ -106,9 +113,10 @@ def constraint_terms(x: Any, u: Any, geom: ImageGeometry, z_star: float, ns: Any
     a_hi = (geom.col_window[1] - cx) / geom.f_px
     b_lo = (geom.row_window[0] - cy) / geom.f_px
     b_hi = (geom.row_window[1] - cy) / geom.f_px
+    r = geom.disc_radius_m
     terms = []
     for xc, yc, zc in points_camera(x, u, geom, z_star, ns):
-        terms += [xc - a_hi * zc, a_lo * zc - xc, yc - b_hi * zc, b_lo * zc - yc]
+        terms += [xc + r - a_hi * zc, a_lo * zc - xc + r, yc + r - b_hi * zc, b_lo * zc - yc + r]
     return terms
 
 
@@ -127,11 +135,11 @@ def aggregated_terms(
     b_hi = (geom.row_window[1] - cy) / geom.f_px
     edges: list[list[Any]] = [[], [], [], []]
     for xc, yc, zc in points_camera(x, u, geom, z_star, ns):
-        a, b = xc / zc, yc / zc
-        edges[0].append(a - a_hi)
-        edges[1].append(a_lo - a)
-        edges[2].append(b - b_hi)
-        edges[3].append(b_lo - b)
+        a, b, rn = xc / zc, yc / zc, geom.disc_radius_m / zc
+        edges[0].append(a + rn - a_hi)
+        edges[1].append(a_lo - a + rn)
+        edges[2].append(b + rn - b_hi)
+        edges[3].append(b_lo - b + rn)
     out = []
     for terms in edges:
         # Shifted by the largest term so that exp never overflows (far outside the image, or

@@ -68,6 +68,35 @@ def test_aggregated_constraint_is_conservative(camera) -> None:
             assert np.all((pix >= 20) & (pix <= np.array([w - 20, h - 20])))
 
 
+def test_disc_rows_keep_each_whole_disc_inside_the_window(camera) -> None:
+    # With discs, a point counts as inside only if its disc's image (radius f r / z^c px)
+    # is: each row is the centre's row moved out by exactly that radius.
+    assert camera.disc_radius_m == pytest.approx(0.03)  # from the profile's target section
+    centres = vis.image_geometry(camera, 0.0, 20.0)
+    discs = vis.image_geometry(camera, 0.0, 20.0, discs=True)
+    rng = np.random.default_rng(2)
+    w, h = camera.sensor_px
+    kept_out = 0
+    for _ in range(500):
+        x = S0 + rng.uniform(-0.6, 0.6, 7) * np.array([1, 1, 1, 1, 0, 0, 0])
+        u = rng.uniform(-2, 2, 4)
+        pix = vis.pixels(x, u, discs, 1.0)
+        zc = np.array([p[2] for p in vis.points_camera(x, u, discs, 1.0, np)])
+        radius_px = discs.f_px * 0.03 / zc
+        exact = np.array(vis.constraint_terms(x, u, discs, 1.0, np)).reshape(-1, 4)
+        plain = np.array(vis.constraint_terms(x, u, centres, 1.0, np)).reshape(-1, 4)
+        # In the division-free form the shift is r (m) on every row of every point.
+        np.testing.assert_allclose(exact - plain, 0.03, rtol=1e-12)
+        lo, hi = pix - radius_px[:, None], pix + radius_px[:, None]
+        whole = np.all((lo >= 20) & (hi <= np.array([w - 20, h - 20])))
+        assert np.all(exact <= 0) == whole
+        g = np.array(vis.aggregated_terms(x, u, discs, 1.0, np, 200.0))
+        if np.all(g <= 0):
+            assert whole
+        kept_out += whole != np.all(plain <= 0)
+    assert kept_out > 0  # some centres inside the window whose discs are not
+
+
 def _run(config, design, camera, enabled: bool):
     cfg = dataclasses.replace(
         config, visibility=dataclasses.replace(config.visibility, enabled=enabled)
