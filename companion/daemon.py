@@ -663,7 +663,7 @@ class Companion:
             capture_us = marks[0]
             assert capture_us is not None  # a frame's own stamp
             self.stats.latency_ms.append((sent.autopilot_us - capture_us) / 1e3)
-            if len(marks) == len(LATENCY_STAGES) + 1 and None not in marks:
+            if None not in marks:
                 for name, (a, b) in zip(LATENCY_STAGES, itertools.pairwise(marks), strict=True):
                     self.stats.stage_ms[name].append((b - a) / 1e3)
 

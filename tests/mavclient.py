@@ -37,6 +37,16 @@ def mavlogdump(tlog: Path, message: str) -> str | None:
     ).stdout
 
 
+def gcs_connection(instance: int, source_system: int = 250) -> Any:
+    """A pymavlink connection to SITL instance ``instance``'s GCS link (its port 18570 + N)."""
+    return mavutil.mavlink_connection(
+        f"udpout:127.0.0.1:{18570 + instance}",
+        source_system=source_system,
+        source_component=190,
+        dialect="common",
+    )
+
+
 def px4_mode(custom_mode: int) -> tuple[int, int]:
     return (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
 

@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from flightlib import derived_profile
+from mavclient import gcs_connection
 from pymavlink import mavutil
 from sitl_process import PROFILE, ROOT, running_sitl
 
@@ -212,10 +213,7 @@ def test_a_gcs_leaving_offboard_stops_the_calibration_at_once(tmp_path: Path) ->
         proc = calibrate(PROFILE, sitl.instance, tmp_path / "log")
         try:
             wait_for_offboard(truth, proc, after_s=3.0)
-            gcs = mavutil.mavlink_connection(
-                f"udpout:127.0.0.1:{18570 + sitl.instance}", source_system=250,
-                source_component=190, dialect="common",
-            )  # fmt: skip
+            gcs = gcs_connection(sitl.instance)
             gcs.mav.command_long_send(sitl.system_id, 1, 176, 0, 1, 3, 0, 0, 0, 0, 0)  # POSCTL
             code, doc, err = finish(proc, 60)
             gcs.close()

@@ -19,6 +19,7 @@ from typing import Any
 
 import pytest
 from flightlib import derived_profile, fly
+from mavclient import gcs_connection
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 from sitl_process import PROFILE, running_sitl
@@ -65,12 +66,7 @@ class GcsListener:
     """A pymavlink GCS on the SITL's GCS link, collecting (wall s, message) in a thread."""
 
     def __init__(self, sitl: Any, streams: dict[int, float] | None = None) -> None:
-        self.conn = mavutil.mavlink_connection(
-            f"udpout:127.0.0.1:{18570 + sitl.instance}",
-            source_system=250,
-            source_component=190,
-            dialect="common",
-        )
+        self.conn = gcs_connection(sitl.instance)
         self.system_id = sitl.system_id
         self.messages: list[tuple[float, Any]] = []
         self._lock = threading.Lock()

@@ -15,7 +15,7 @@ import socket
 import time
 
 import pytest
-from mavclient import mavlogdump
+from mavclient import PX4_POSCTL, gcs_connection, mavlogdump
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 from sitl_process import PROFILE, running_sitl
@@ -376,10 +376,7 @@ def test_hand_back_leaves_a_vehicle_the_gcs_just_took_in_the_gcs_mode():
 
     async def scenario(sitl):
         link = MavlinkLink(link_config(sitl))
-        gcs = mavutil.mavlink_connection(
-            f"udpout:127.0.0.1:{18570 + sitl.instance}", source_system=250,
-            source_component=190, dialect="common",
-        )  # fmt: skip
+        gcs = gcs_connection(sitl.instance)
         try:
             await link.connect()
             await link.wait_healthy(5.0)
@@ -388,7 +385,9 @@ def test_hand_back_leaves_a_vehicle_the_gcs_just_took_in_the_gcs_mode():
             handed = await link.hand_back()
             after_ours = link.state.mode
             await link.start_offboard()
-            gcs.mav.command_long_send(sitl.system_id, 1, 176, 0, 1, 3, 0, 0, 0, 0, 0)  # POSCTL
+            gcs.mav.command_long_send(
+                sitl.system_id, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, 1, *PX4_POSCTL, 0, 0, 0, 0
+            )
             # Block the loop on purpose: the SITL switches and sends on, the link reads nothing.
             time.sleep(0.1)  # noqa: ASYNC251
             stale = link.state.mode
