@@ -19,6 +19,8 @@ class SupervisorConfig:
     loss) with the target out of view, climb at this rate (m/s) to ``search_altitude_m`` (m
     above the local origin; null = ``takeoff_altitude_m``), where the camera sees more ground,
     and servo as soon as the target is seen; at that height ``t_abort_s`` without it aborts.
+    An engagement on a frame captured before it whose target is lost before a later frame
+    shows it searches too (once: a loss after the search holds, as mid-servo).
     0 disables it: the engagement holds where it is, as a target lost mid-servo always does.
     """
 

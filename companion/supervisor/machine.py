@@ -112,6 +112,9 @@ class Supervisor:
         self._stop_then_wait = False
         self._servo_ok_us: int | None = None  # last tick spent servoing (not holding)
         self._search_top_us: int | None = None  # when the search climb reached its height
+        # When an engagement went straight to SERVOING on a frame captured before it (None
+        # once a search has run): a loss before any later frame showed the target searches.
+        self._engaged_us: int | None = None
         self.transitions: list[tuple[int, State, State, str]] = []
         self.on_transition = None  # callable(old, new, reason), e.g. STATUSTEXT to the GCS
 
@@ -244,6 +247,7 @@ class Supervisor:
                     )
                     return self._search(obs)
                 self._go(t, State.SERVOING, "OFFBOARD active")
+                self._engaged_us = t
                 return Action.SERVO if self._have_target(obs) else Action.STREAM_HOLD
             if self._in_state_s(t) >= cfg.prime_s and not self._pending:
                 self._pending = True
@@ -310,6 +314,13 @@ class Supervisor:
     def _have_target(self, obs: Observation) -> bool:
         return obs.feature_age_s is not None and obs.feature_age_s <= self.cfg.t_lost_s
 
+    def _never_seen_engaged(self, obs: Observation) -> bool:
+        """Searching is on, and the last valid frame was captured before the engagement."""
+        if self.cfg.search_climb_m_s <= 0 or self._engaged_us is None:
+            return False
+        age_s = obs.feature_age_s
+        return age_s is not None and obs.t_us - age_s * 1e6 < self._engaged_us
+
     def _abort(self, t: int, why: str) -> Action:
         action = Action.LAND if self.cfg.abort_action == "land" else Action.HAND_BACK
         self._final_done = False
@@ -322,6 +333,7 @@ class Supervisor:
         abort (also when the climb takes longer than it should: a height that never comes)."""
         t, cfg = obs.t_us, self.cfg
         if self._have_target(obs):
+            self._engaged_us = None
             self._go(t, State.SERVOING, f"target in view at {obs.height_m or 0.0:.2f} m: servoing")
             return Action.SERVO
         climb_s = cfg.search_height_m / cfg.search_climb_m_s
@@ -345,6 +357,19 @@ class Supervisor:
         # Holding (target lost or solver failing, in any alternation) for t_abort_s: abort.
         stalled = (t - self._servo_ok_us) / 1e6 >= cfg.t_abort_s
         if not self._have_target(obs):
+            if s == State.SERVOING and self._never_seen_engaged(obs):
+                # The engagement judged the target in view on a frame from before it (a
+                # restart over a failsafe hold with a point at the edge): it was never seen
+                # engaged, so it is treated as an engagement without the target. Once only.
+                self._engaged_us = None
+                self._search_top_us = None
+                self._go(
+                    t,
+                    State.SEARCHING,
+                    f"target lost before any frame since the engagement showed it: climbing "
+                    f"to {cfg.search_height_m} m to look for it",
+                )
+                return self._search(obs)
             if s != State.TARGET_LOST:
                 self._lost_since_us = t
                 self._converged_since_us = None

@@ -286,3 +286,34 @@ def test_without_search_an_engagement_without_the_target_holds_where_it_is():
     d = engage_without_target(SupervisorConfig(auto=True), 1.5)
     assert d.tick(mode=FlightMode.OFFBOARD) == Action.STREAM_HOLD
     assert d.tick() == Action.STREAM_HOLD and d.sup.state == State.TARGET_LOST
+
+
+def test_a_target_lost_before_any_frame_since_the_engagement_searches_once():
+    # Engaged on a frame 0.45 s old (captured before the engagement), then no valid frame.
+    d = engage_without_target(SEARCH, 1.2)
+    assert d.tick(mode=FlightMode.OFFBOARD, feature_age_s=0.45) == Action.SERVO
+    assert d.sup.state == State.SERVOING
+    assert d.tick(feature_age_s=0.55) == Action.SEARCH
+    assert d.sup.state == State.SEARCHING
+    assert d.tick(height_m=1.5) == Action.SEARCH
+    # Found on the climb; lost again: the specified hold this time, no second search.
+    assert d.tick(height_m=2.0, feature_age_s=0.05) == Action.SERVO
+    assert d.tick(feature_age_s=0.6) == Action.STREAM_HOLD
+    assert d.sup.state == State.TARGET_LOST
+
+
+def test_a_target_seen_since_the_engagement_and_lost_holds_where_it_is():
+    d = engage_without_target(SEARCH, 1.2)
+    assert d.tick(mode=FlightMode.OFFBOARD, feature_age_s=0.45) == Action.SERVO
+    assert d.tick(feature_age_s=0.05) == Action.SERVO  # a frame from after the engagement
+    # Then none: that frame ages past t_lost.
+    assert [d.tick(feature_age_s=0.05 + 0.1 * i) for i in range(1, 5)] == [Action.SERVO] * 4
+    assert d.tick(feature_age_s=0.55) == Action.STREAM_HOLD
+    assert d.sup.state == State.TARGET_LOST
+
+
+def test_without_search_a_target_lost_right_after_the_engagement_holds():
+    d = engage_without_target(SupervisorConfig(auto=True), 1.2)
+    assert d.tick(mode=FlightMode.OFFBOARD, feature_age_s=0.45) == Action.SERVO
+    assert d.tick(feature_age_s=0.55) == Action.STREAM_HOLD
+    assert d.sup.state == State.TARGET_LOST
