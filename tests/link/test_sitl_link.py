@@ -34,6 +34,7 @@ from companion.link import (
     load_link_config,
     with_instance,
 )
+from companion.link.factory import make_link
 from companion.link.setpoints import quat_from_euler
 from companion.vision.attitude import AttitudeHistory
 
@@ -370,12 +371,16 @@ def test_takeoff_offboard_velocity_attitude_and_failsafe(tmp_path):
         assert sum(line.count("COMMAND_ACK") for line in out.splitlines()) >= 4
 
 
-def test_hand_back_leaves_a_vehicle_the_gcs_just_took_in_the_gcs_mode():
+@pytest.mark.parametrize("backend", ["pymavlink", "mavsdk"])
+def test_hand_back_leaves_a_vehicle_the_gcs_just_took_in_the_gcs_mode(backend):
     """The hand-back decides on a HEARTBEAT sent after it was decided, not on the last one
-    read: a GCS that switched to POSCTL a moment before keeps POSCTL, no HOLD goes out."""
+    read: a GCS that switched to POSCTL a moment before keeps POSCTL, no HOLD goes out. On
+    MAVSDK too, whose HEARTBEAT and attitude arrive on separate streams from mavsdk_server."""
+    if backend == "mavsdk":
+        pytest.importorskip("mavsdk")
 
     async def scenario(sitl):
-        link = MavlinkLink(link_config(sitl))
+        link = make_link(link_config(sitl, backend=backend), hover_thrust=0.5)
         gcs = gcs_connection(sitl.instance)
         try:
             await link.connect()
