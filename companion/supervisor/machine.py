@@ -238,14 +238,7 @@ class Supervisor:
             if obs.mode == FlightMode.OFFBOARD and self._offboard_asked:
                 self._lost_since_us = None
                 if cfg.search_climb_m_s > 0 and not self._have_target(obs):
-                    self._search_top_us = None
-                    self._go(
-                        t,
-                        State.SEARCHING,
-                        f"OFFBOARD active, target not in view: climbing to "
-                        f"{cfg.search_height_m} m to look for it",
-                    )
-                    return self._search(obs)
+                    return self._start_search(obs, "OFFBOARD active, target not in view")
                 self._go(t, State.SERVOING, "OFFBOARD active")
                 self._engaged_us = t
                 return Action.SERVO if self._have_target(obs) else Action.STREAM_HOLD
@@ -328,6 +321,15 @@ class Supervisor:
         self._pending = True
         return action
 
+    def _start_search(self, obs: Observation, why: str) -> Action:
+        self._search_top_us = None
+        self._go(
+            obs.t_us,
+            State.SEARCHING,
+            f"{why}: climbing to {self.cfg.search_height_m} m to look for it",
+        )
+        return self._search(obs)
+
     def _search(self, obs: Observation) -> Action:
         """Climb until the target is seen; hold at the search height for t_abort_s, then
         abort (also when the climb takes longer than it should: a height that never comes)."""
@@ -362,14 +364,9 @@ class Supervisor:
                 # restart over a failsafe hold with a point at the edge): it was never seen
                 # engaged, so it is treated as an engagement without the target. Once only.
                 self._engaged_us = None
-                self._search_top_us = None
-                self._go(
-                    t,
-                    State.SEARCHING,
-                    f"target lost before any frame since the engagement showed it: climbing "
-                    f"to {cfg.search_height_m} m to look for it",
+                return self._start_search(
+                    obs, "target lost before any frame since the engagement showed it"
                 )
-                return self._search(obs)
             if s != State.TARGET_LOST:
                 self._lost_since_us = t
                 self._converged_since_us = None
