@@ -400,6 +400,9 @@ def _nlpsol_options(cfg: SolverConfig, structure: dict[str, Any]) -> tuple[str, 
             # The shooting gaps as equalities, not as rows with lb = ub: median 0.84 -> 0.52 ms,
             # p99 3.1 -> 2.0 ms with the real-image rows at N = 4, same solutions (measured).
             qp_opts |= {"printLevel": "none", "enableEqualities": True}
+        # The exact Hessian is indefinite (bilinear model), yet convexifying it lost: at N = 20
+        # with qrqp or hpipm, convexify_strategy regularize, eigen-clip or eigen-reflect took 7
+        # SQP iterations at the median instead of 2, or went to the backup (measured).
         opts: dict[str, Any] = {
             "qpsol": cfg.qpsol,
             "qpsol_options": qp_opts,
