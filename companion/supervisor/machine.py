@@ -112,8 +112,8 @@ class Supervisor:
         self._stop_then_wait = False
         self._servo_ok_us: int | None = None  # last tick spent servoing (not holding)
         self._search_top_us: int | None = None  # when the search climb reached its height
-        # When an engagement went straight to SERVOING on a frame captured before it (None
-        # once a search has run): a loss before any later frame showed the target searches.
+        # When the engagement went straight to SERVOING (None once a search has started): a
+        # loss before any frame captured since showed the target searches.
         self._engaged_us: int | None = None
         self.transitions: list[tuple[int, State, State, str]] = []
         self.on_transition = None  # callable(old, new, reason), e.g. STATUSTEXT to the GCS
@@ -323,6 +323,7 @@ class Supervisor:
 
     def _start_search(self, obs: Observation, why: str) -> Action:
         self._search_top_us = None
+        self._engaged_us = None  # a search ends what an engagement on a stale frame allows
         self._go(
             obs.t_us,
             State.SEARCHING,
@@ -335,7 +336,6 @@ class Supervisor:
         abort (also when the climb takes longer than it should: a height that never comes)."""
         t, cfg = obs.t_us, self.cfg
         if self._have_target(obs):
-            self._engaged_us = None
             self._go(t, State.SERVOING, f"target in view at {obs.height_m or 0.0:.2f} m: servoing")
             return Action.SERVO
         climb_s = cfg.search_height_m / cfg.search_climb_m_s
@@ -363,7 +363,6 @@ class Supervisor:
                 # The engagement judged the target in view on a frame from before it (a
                 # restart over a failsafe hold with a point at the edge): it was never seen
                 # engaged, so it is treated as an engagement without the target. Once only.
-                self._engaged_us = None
                 return self._start_search(
                     obs, "target lost before any frame since the engagement showed it"
                 )
