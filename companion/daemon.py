@@ -58,7 +58,7 @@ from companion.vision.frame import (
     FrameDecodeError,
     FrameSourceError,
     FrameTimeoutError,
-    JpegFrame,
+    WireFrame,
 )
 from companion.vision.pipeline import FeatureResult, VisionPipeline
 from companion.vision.sources import make_frame_source
@@ -320,7 +320,7 @@ class Companion:
                 key = str(result.reason)
                 st.rejected[key] = st.rejected.get(key, 0) + 1
 
-    def _features(self, frame: Frame | JpegFrame) -> FeatureResult:
+    def _features(self, frame: Frame | WireFrame) -> FeatureResult:
         """Decode (if the source did not) and process one frame: in the vision worker."""
         return self.pipeline.process(frame.decoded())
 

@@ -25,6 +25,7 @@ sitl:
     frame_rate_hz: 10
     noise_std: 2.0
     frame_port: 5600
+    encoding: raw              # rows as a CSI camera delivers them; jpeg: an MJPEG camera
   target:
     <<: *target
   params:

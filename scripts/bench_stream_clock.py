@@ -79,7 +79,7 @@ def read_jpeg(sock: socket.socket, clock, rec: Recording, stop: threading.Event)
             arrival = clock()
             if arrival:
                 rec.jpeg_latency_us.append(arrival - frame.capture_time_us)
-            image = cv2.imdecode(np.frombuffer(frame.jpeg, np.uint8), cv2.IMREAD_GRAYSCALE)
+            image = cv2.imdecode(np.frombuffer(frame.payload, np.uint8), cv2.IMREAD_GRAYSCALE)
             rec.truth[frame.frame_number] = (frame.capture_time_us, visible(image))
 
 

@@ -134,6 +134,10 @@ class CameraConfig:
     noise_std: float = field(default=2.0, metadata=non_negative())  # grey levels
     blur_sigma_px: float = field(default=0.0, metadata=non_negative())
     ground_texture: bool = True
+    # "raw": 8-bit rows, no compression (docs/frame-protocol.md), as a CSI or V4L2 camera hands
+    # a companion its frames: at 648x486 it takes the JPEG encode and the companion's decode
+    # (together 1.3 ms cold) off the latency's path for 6 datagrams instead of 1 on loopback.
+    encoding: Literal["jpeg", "raw"] = "jpeg"
     # 80, not 90: encode 0.56 against 0.69 ms and the companion's decode 0.53 against 0.84 ms
     # a 648x486 frame (on the latency's path), the same detected centres (0.041 against
     # 0.041 px rms on rendered frames), a 28 instead of 48 KB datagram.

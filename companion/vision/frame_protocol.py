@@ -1,8 +1,9 @@
 """The SITL's frame datagrams (docs/frame-protocol.md): parsing and reassembly, no I/O.
 
 Header: 28 bytes little-endian ``<4sBBHHHIQI`` = magic ``b"IBVF"``, version 1, flags (bit 0:
-colour JPEG), chunk_index, chunk_count, reserved, frame_number, capture_time_us (autopilot
-clock), payload_size; then bytes ``[k*60000, min((k+1)*60000, size))`` of the JPEG.
+colour, bit 1: raw rows instead of a JPEG), chunk_index, chunk_count, width (raw frames' width
+in px, else 0), frame_number, capture_time_us (autopilot clock), payload_size; then bytes
+``[k*60000, min((k+1)*60000, size))`` of the payload.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ MAGIC = b"IBVF"
 VERSION = 1
 CHUNK_BYTES = 60_000
 FLAG_COLOUR = 0x01
+FLAG_RAW = 0x02
 RESTART_GAP = 1000  # frames: a number this far below the newest means the sender restarted
 
 
@@ -27,6 +29,7 @@ class ChunkHeader:
     flags: int
     chunk_index: int
     chunk_count: int
+    width: int
     frame_number: int
     capture_time_us: int
     payload_size: int
@@ -34,19 +37,21 @@ class ChunkHeader:
 
 @dataclass(frozen=True)
 class EncodedFrame:
-    """A complete JPEG with its frame number and capture time (us, autopilot clock)."""
+    """A complete frame's payload (a JPEG, or raw rows ``raw_width`` px wide when that is > 0)
+    with its frame number and capture time (us, autopilot clock)."""
 
-    jpeg: bytes
+    payload: bytes
     frame_number: int
     capture_time_us: int
     colour: bool
+    raw_width: int = 0
 
 
 def parse_datagram(data: bytes) -> tuple[ChunkHeader, bytes]:
     """Split one datagram into its header and payload slice; raises :class:`BadDatagramError`."""
     if len(data) < HEADER.size:
         raise BadDatagramError(f"datagram of {len(data)} bytes is shorter than the header")
-    magic, version, flags, index, count, _, number, time_us, size = HEADER.unpack_from(data)
+    magic, version, flags, index, count, width, number, time_us, size = HEADER.unpack_from(data)
     if magic != MAGIC:
         raise BadDatagramError(f"bad magic {magic!r}")
     if version != VERSION:
@@ -60,18 +65,26 @@ def parse_datagram(data: bytes) -> tuple[ChunkHeader, bytes]:
         raise BadDatagramError(
             f"chunk {index}/{count} carries {len(payload)} bytes of a {size}-byte frame"
         )
-    return ChunkHeader(flags, index, count, number, time_us, size), payload
+    if flags & FLAG_RAW and width == 0:
+        raise BadDatagramError("raw frame chunk without a width")
+    return ChunkHeader(flags, index, count, width, number, time_us, size), payload
 
 
 def pack_frame(
-    jpeg: bytes, frame_number: int, capture_time_us: int, colour: bool = False
+    payload: bytes,
+    frame_number: int,
+    capture_time_us: int,
+    colour: bool = False,
+    raw_width: int = 0,
 ) -> list[bytes]:
-    """Datagrams of one frame, as the SITL sends them (used by tests and tools)."""
-    count = max(1, -(-len(jpeg) // CHUNK_BYTES))
-    flags = FLAG_COLOUR if colour else 0
+    """Datagrams of one frame (a JPEG, or raw rows ``raw_width`` px wide), as the SITL sends
+    them (used by tests and tools)."""
+    count = max(1, -(-len(payload) // CHUNK_BYTES))
+    flags = (FLAG_COLOUR if colour else 0) | (FLAG_RAW if raw_width else 0)
+    size = len(payload)
     return [
-        HEADER.pack(MAGIC, VERSION, flags, k, count, 0, frame_number, capture_time_us, len(jpeg))
-        + jpeg[k * CHUNK_BYTES : (k + 1) * CHUNK_BYTES]
+        HEADER.pack(MAGIC, VERSION, flags, k, count, raw_width, frame_number, capture_time_us, size)
+        + payload[k * CHUNK_BYTES : (k + 1) * CHUNK_BYTES]
         for k in range(count)
     ]
 
@@ -119,6 +132,8 @@ class FrameReassembler:
         if (
             partial.header.payload_size != header.payload_size
             or partial.header.chunk_count != header.chunk_count
+            or partial.header.flags != header.flags
+            or partial.header.width != header.width
         ):
             self.bad += 1
             return None
@@ -127,9 +142,11 @@ class FrameReassembler:
             return None
         del self._partial[number]
         self._newest_complete = number
-        jpeg = b"".join(partial.chunks[k] for k in range(header.chunk_count))
-        if len(jpeg) != header.payload_size:
+        payload = b"".join(partial.chunks[k] for k in range(header.chunk_count))
+        if len(payload) != header.payload_size:
             self.bad += 1
             self.dropped += 1
             return None
-        return EncodedFrame(jpeg, number, header.capture_time_us, bool(header.flags & FLAG_COLOUR))
+        colour = bool(header.flags & FLAG_COLOUR)
+        raw_width = header.width if header.flags & FLAG_RAW else 0
+        return EncodedFrame(payload, number, header.capture_time_us, colour, raw_width)

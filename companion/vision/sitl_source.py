@@ -1,9 +1,9 @@
 """Frames from the SITL's camera: the UDP protocol of docs/frame-protocol.md.
 
 Datagrams are reassembled as they arrive (in the event loop: it is a dictionary update);
-only the newest complete JPEG is kept, and it is decoded off the event loop when the
-consumer asks for the next frame, so frames the controller has no time for are never
-decoded. With ``decode=False`` the consumer gets the :class:`JpegFrame` and decodes it
+only the newest complete frame (a JPEG or raw rows) is kept, and it is decoded off the event
+loop when the consumer asks for the next frame, so frames the controller has no time for are
+never decoded. With ``decode=False`` the consumer gets the :class:`WireFrame` and decodes it
 itself, in the thread that processes it (the daemon: one worker hop per frame, not two).
 """
 
@@ -18,7 +18,7 @@ from companion.vision.frame import (
     FrameDecodeError,
     FrameSourceError,
     FrameTimeoutError,
-    JpegFrame,
+    WireFrame,
 )
 from companion.vision.frame_protocol import EncodedFrame, FrameReassembler
 
@@ -44,7 +44,7 @@ class SitlUdpFrameSource:
     ``port`` 0 binds any free port (``port`` holds the bound one after :meth:`open`).
     ``sensor_px`` (width, height) is the profile's full sensor, from which each frame's
     binning is inferred. ``timeout_s`` bounds each wait; ``color`` decodes BGR instead of
-    greyscale; ``decode`` False yields :class:`JpegFrame` (the consumer decodes). Counters:
+    greyscale; ``decode`` False yields :class:`WireFrame` (the consumer decodes). Counters:
     ``received``, ``stale`` (complete frames replaced by a newer one before being read),
     ``undecodable`` (decoded here), and the reassembler's ``bad``/``dropped``.
     """
@@ -132,7 +132,7 @@ class SitlUdpFrameSource:
         self._latest = frame
         self._event.set()
 
-    async def __anext__(self) -> Frame | JpegFrame:
+    async def __anext__(self) -> Frame | WireFrame:
         if self._transport is None and not self._closed:
             raise FrameSourceError(f"{self.name}: open() the source before reading")
         loop = asyncio.get_running_loop()
@@ -150,12 +150,14 @@ class SitlUdpFrameSource:
                     ) from None
                 continue
             encoded, self._latest = self._latest, None
-            frame = JpegFrame(
-                encoded.jpeg,
+            frame = WireFrame(
+                encoded.payload,
                 encoded.frame_number,
                 encoded.capture_time_us,
                 self.sensor_px,
                 self.color,
+                encoded.raw_width,
+                encoded.colour,
             )
             if not self.decode:
                 return frame

@@ -17,7 +17,7 @@ def make_frame_source(
     ``clock_us`` (thread-safe, us on the autopilot's clock) times the arrival of frames that
     carry no capture time of their own (``video``); the SITL's frames carry theirs.
     ``decode`` False lets a source that receives encoded frames (``sitl_udp``) yield them
-    encoded (:class:`~companion.vision.frame.JpegFrame`); ``video`` frames come decoded.
+    encoded (:class:`~companion.vision.frame.WireFrame`); ``video`` frames come decoded.
     """
     src = vision.source
     color = vision.detector.polarity == "color"

@@ -70,7 +70,7 @@ def camera_facts(cam: CameraConfig, port_offset: int) -> CameraFacts:
     streams = [
         StreamFacts(
             stream_id=1,
-            name="jpeg-udp",
+            name=f"{cam.encoding}-udp",
             uri=f"ibvf+udp://{cam.frame_host}:{cam.frame_port + port_offset}",
             type=VIDEO_STREAM_TYPE_RTPUDP,
             **common,

@@ -1,6 +1,7 @@
-"""Frames leave the SITL: JPEG over UDP (docs/frame-protocol.md) and MPEG-TS over UDP.
+"""Frames leave the SITL: JPEG or raw frames over UDP (docs/frame-protocol.md) and MPEG-TS
+over UDP.
 
-:class:`FrameStreamer` owns the UDP socket of the JPEG stream and works in simulation time:
+:class:`FrameStreamer` owns the UDP socket of the frame stream and works in simulation time:
 ``submit`` encodes a captured frame (or drops it, seeded) and queues it until its capture time
 plus ``latency_s``; ``poll(t_now)`` sends what is due. It never blocks and never raises on a
 send failure (nobody listening, full buffer): the frame counts as dropped, the sim goes on.
@@ -25,7 +26,13 @@ from sitl.camera.protocol import encode_frame_datagrams
 from sitl.camera.render import RenderedFrame
 from sitl.config import CameraConfig
 
-__all__ = ["FrameStreamer", "MpegTsStreamer", "encode_frame_datagrams", "encode_jpeg"]
+__all__ = [
+    "FrameStreamer",
+    "MpegTsStreamer",
+    "encode_frame_datagrams",
+    "encode_jpeg",
+    "frame_payload",
+]
 
 log = logging.getLogger(__name__)
 
@@ -33,14 +40,28 @@ log = logging.getLogger(__name__)
 SEND_BUFFER_BYTES = 4 * 1024 * 1024
 
 
+def _channels(image: np.ndarray, colour: bool) -> np.ndarray:
+    """The (H, W) grey render as sent: itself, or in 3 BGR channels for a colour stream."""
+    return cv2.cvtColor(image, cv2.COLOR_GRAY2BGR) if colour and image.ndim == 2 else image
+
+
 def encode_jpeg(image: np.ndarray, quality: int, colour: bool = False) -> bytes:
     """JPEG bytes of a (H, W) uint8 image; ``colour`` sends it as a 3-channel BGR JPEG."""
-    if colour and image.ndim == 2:
-        image = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
-    ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    ok, buf = cv2.imencode(
+        ".jpg", _channels(image, colour), [cv2.IMWRITE_JPEG_QUALITY, int(quality)]
+    )
     if not ok:
         raise RuntimeError("JPEG encoding failed")
     return buf.tobytes()
+
+
+def frame_payload(image: np.ndarray, cam: CameraConfig) -> tuple[bytes, int]:
+    """The wire payload of a (H, W) uint8 image in ``cam.encoding`` and the raw width (px)
+    its header carries: a JPEG and 0, or the rows themselves and the image's width."""
+    if cam.encoding == "raw":
+        rows = np.ascontiguousarray(_channels(image, cam.colour))
+        return rows.tobytes(), rows.shape[1]
+    return encode_jpeg(image, cam.jpeg_quality, cam.colour), 0
 
 
 class FrameStreamer:
@@ -82,9 +103,11 @@ class FrameStreamer:
         if self._cam.drop_probability > 0 and self._rng.random() < self._cam.drop_probability:
             self.frames_dropped += 1
             return
-        jpeg = encode_jpeg(frame.image, self._cam.jpeg_quality, self._cam.colour)
         capture_us = round(t_capture * 1e6)
-        datagrams = encode_frame_datagrams(number, capture_us, jpeg, colour=self._cam.colour)
+        payload, width = frame_payload(frame.image, self._cam)
+        datagrams = encode_frame_datagrams(
+            number, capture_us, payload, self._cam.colour, raw_width=width
+        )
         self._queue.append((t_capture + self._cam.latency_s, datagrams))
 
     def poll(self, t_now: float) -> int:

@@ -120,12 +120,10 @@ def test_garbage_on_the_companion_port_is_ignored(tmp_path: Path):
 def test_frame_drops_and_latency(tmp_path: Path):
     # At real time: with a third of the frames lost the servo often runs on deadline ticks and
     # the plan's inputs, whose timing a loaded CI machine stretches twice as much at 2x (it
-    # once cost 0.04 m/s over the bound there).
-    res = fly(
-        tmp_path,
-        speed=1.0,
-        sitl_args=("--set", "camera.drop_probability=0.3", "--set", "camera.latency_s=0.05"),
-    )
+    # once cost 0.04 m/s over the bound there). JPEG frames, not the profile's raw ones: the
+    # daemon's decoding path flies here.
+    sets = ("camera.drop_probability=0.3", "camera.latency_s=0.05", "camera.encoding=jpeg")
+    res = fly(tmp_path, speed=1.0, sitl_args=tuple(a for kv in sets for a in ("--set", kv)))
     # A third of the frames lost and 50 ms late: the servo flies on older features.
     assert_converged_safely(res)
     assert res.companion["frames_dropped"] > 0

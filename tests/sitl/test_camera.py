@@ -390,7 +390,7 @@ def test_datagrams_round_trip_and_fit_in_udp() -> None:
     assembler = FrameAssembler()
     assert assembler.add(datagrams[2]) is None and assembler.add(datagrams[0]) is None
     frame = assembler.add(datagrams[1])
-    assert frame is not None and frame.jpeg == jpeg and frame.colour
+    assert frame is not None and frame.payload == jpeg and frame.colour
     small = encode_frame_datagrams(8, 1, b"\xff\xd8tiny")
     assert len(small) == 1 and len(small[0]) == 28 + 6
     with pytest.raises(ValueError):
@@ -423,7 +423,7 @@ def test_frames_arrive_with_numbers_timestamps_and_latency(receiver: socket.sock
     assert [f.capture_time_us for f in frames] == [12_000_000, 12_100_000, 12_200_000]
     assert streamer.frames_sent == 3 and streamer.frames_dropped == 0
     for frame, original in zip(frames, rendered, strict=True):
-        image = cv2.imdecode(np.frombuffer(frame.jpeg, np.uint8), cv2.IMREAD_UNCHANGED)
+        image = cv2.imdecode(np.frombuffer(frame.payload, np.uint8), cv2.IMREAD_UNCHANGED)
         assert image.shape == (486, 648) and not frame.colour
         assert np.abs(image.astype(int) - original.image).mean() < 2.0
 
@@ -440,8 +440,8 @@ def test_large_frame_is_chunked_and_reassembles(receiver: socket.socket) -> None
         (received,) = receive_frames(receiver, 1)
     finally:
         streamer.close()
-    assert received.jpeg == jpeg and received.capture_time_us == 500_000
-    decoded = cv2.imdecode(np.frombuffer(received.jpeg, np.uint8), cv2.IMREAD_GRAYSCALE)
+    assert received.payload == jpeg and received.capture_time_us == 500_000
+    decoded = cv2.imdecode(np.frombuffer(received.payload, np.uint8), cv2.IMREAD_GRAYSCALE)
     assert decoded.shape == (1944, 2592)
 
 
@@ -469,7 +469,7 @@ def test_a_lost_chunk_drops_only_that_frame(receiver: socket.socket) -> None:
     finally:
         sender.close()
     assert [f.frame_number for f in frames] == [0, 2]
-    assert [f.jpeg for f in frames] == [jpegs[0], jpegs[2]]
+    assert [f.payload for f in frames] == [jpegs[0], jpegs[2]]
     assert assembler.frames_dropped == 1
 
 
@@ -493,6 +493,35 @@ def test_seeded_drops_leave_gaps_in_frame_numbers(receiver: socket.socket) -> No
     assert [f.capture_time_us for f in frames] == [100_000 * n for n in numbers]
 
 
+@pytest.mark.parametrize("colour", [False, True])
+def test_raw_frames_carry_the_exact_image_row_by_row(receiver: socket.socket, colour: bool) -> None:
+    cam = dataclasses.replace(
+        QUIET, encoding="raw", colour=colour, frame_port=receiver.getsockname()[1]
+    )
+    rendered = quiet_frame(1.0, CameraRenderer(cam, TARGET))
+    streamer = FrameStreamer(cam)
+    try:
+        streamer.submit(1.0, rendered)
+        assert streamer.poll(1.0) == 1
+        (frame,) = receive_frames(receiver, 1)
+    finally:
+        streamer.close()
+    channels = 3 if colour else 1
+    assert frame.raw_width == 648 and frame.colour == colour
+    assert len(frame.payload) == 648 * 486 * channels  # 6 or 16 chunks
+    image = np.frombuffer(frame.payload, np.uint8).reshape((486, 648, channels))
+    assert all(np.array_equal(image[:, :, c], rendered.image) for c in range(channels))
+
+
+def test_raw_payload_must_be_whole_rows() -> None:
+    with pytest.raises(ValueError, match="whole rows"):
+        encode_frame_datagrams(0, 0, bytes(649), raw_width=648)
+    (datagram,) = encode_frame_datagrams(0, 0, bytes(2 * 648), raw_width=648)
+    chunk = parse_datagram(datagram)
+    assert chunk.raw_width == 648 and datagram[5] == 0x02  # flags: raw, grey
+    assert parse_datagram(encode_frame_datagrams(0, 0, b"\xff\xd8")[0]).raw_width == 0
+
+
 def test_colour_frames_are_flagged_bgr(receiver: socket.socket) -> None:
     cam = dataclasses.replace(QUIET, colour=True, frame_port=receiver.getsockname()[1])
     streamer = FrameStreamer(cam)
@@ -502,7 +531,7 @@ def test_colour_frames_are_flagged_bgr(receiver: socket.socket) -> None:
         (frame,) = receive_frames(receiver, 1)
     finally:
         streamer.close()
-    image = cv2.imdecode(np.frombuffer(frame.jpeg, np.uint8), cv2.IMREAD_UNCHANGED)
+    image = cv2.imdecode(np.frombuffer(frame.payload, np.uint8), cv2.IMREAD_UNCHANGED)
     assert frame.colour and image.shape == (486, 648, 3)
 
 

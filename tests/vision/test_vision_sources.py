@@ -16,7 +16,7 @@ from companion.vision.frame import (
     FrameDecodeError,
     FrameSourceError,
     FrameTimeoutError,
-    JpegFrame,
+    WireFrame,
 )
 from companion.vision.frame_protocol import (
     CHUNK_BYTES,
@@ -66,7 +66,7 @@ def test_chunked_frame_reassembles_in_any_order():
     r = FrameReassembler()
     assert r.feed(chunks[2]) is None and r.feed(chunks[0]) is None
     frame = r.feed(chunks[1])
-    assert frame is not None and frame.jpeg == payload
+    assert frame is not None and frame.payload == payload
     assert (frame.frame_number, frame.capture_time_us, frame.colour) == (5, 77, True)
     assert r.feed(chunks[1]) is None  # a duplicate never completes a frame twice
 
@@ -102,7 +102,7 @@ def test_any_equal_chunk_size_reassembles():
     ]
     r = FrameReassembler()
     frames = [r.feed(d) for d in reversed(datagrams)]
-    assert frames[-1] is not None and frames[-1].jpeg == payload
+    assert frames[-1] is not None and frames[-1].payload == payload
 
 
 def test_sender_restart_is_followed():
@@ -179,7 +179,7 @@ def test_udp_source_can_leave_decoding_to_the_consumer():
             image = numbered_image(7)
             _send(src.port, pack_frame(jpeg(image), 7, 700_000))
             encoded = await src.__anext__()
-            assert isinstance(encoded, JpegFrame)
+            assert isinstance(encoded, WireFrame)
             assert (encoded.number, encoded.capture_time_us) == (7, 700_000)
             frame = encoded.decoded()
             assert (frame.number, frame.capture_time_us, frame.binning) == (7, 700_000, 4)
@@ -193,6 +193,46 @@ def test_udp_source_can_leave_decoding_to_the_consumer():
             with pytest.raises(FrameSourceError, match="640x480"):
                 (await src.__anext__()).decoded()
             assert src.undecodable == 0
+
+    asyncio.run(run())
+
+
+def test_raw_frames_are_the_received_rows():
+    image = numbered_image(3, noisy=True)
+    bgr = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+    r = FrameReassembler()
+    chunks = pack_frame(image.tobytes(), 3, 300, raw_width=648)
+    assert len(chunks) == 6
+    encoded = [r.feed(c) for c in chunks][-1]
+    assert encoded is not None and encoded.raw_width == 648 and not encoded.colour
+    wire = WireFrame(encoded.payload, 3, 300, SENSOR, raw_width=encoded.raw_width)
+    frame = wire.decoded()
+    assert frame.binning == 4 and np.array_equal(frame.image, image)  # exact: no codec
+    # A colour stream decodes to what the consumer asked for, either way.
+    as_grey = WireFrame(bgr.tobytes(), 4, 400, SENSOR, raw_width=648, raw_colour=True)
+    assert np.array_equal(as_grey.decoded().image, image)
+    as_bgr = WireFrame(image.tobytes(), 5, 500, SENSOR, color=True, raw_width=648)
+    assert np.array_equal(as_bgr.decoded().image, bgr)
+    with pytest.raises(FrameDecodeError, match="not whole rows of 648 px"):
+        WireFrame(image.tobytes()[:-1], 6, 600, SENSOR, raw_width=648).decoded()
+    with pytest.raises(FrameSourceError, match="640x480"):
+        WireFrame(bytes(640 * 480), 7, 700, SENSOR, raw_width=640).decoded()
+
+
+def test_raw_flag_without_a_width_is_a_bad_datagram():
+    data = struct.pack("<4sBBHHHIQI", b"IBVF", 1, 0x02, 0, 1, 0, 1, 0, 3) + b"abc"
+    r = FrameReassembler()
+    assert r.feed(data) is None and r.bad == 1
+
+
+def test_udp_source_delivers_raw_frames():
+    async def run():
+        async with SitlUdpFrameSource("127.0.0.1", 0, SENSOR, timeout_s=2.0) as src:
+            image = numbered_image(9, noisy=True)
+            _send(src.port, pack_frame(image.tobytes(), 9, 900_000, raw_width=648))
+            frame = await src.__anext__()
+            assert (frame.number, frame.capture_time_us, frame.binning) == (9, 900_000, 4)
+            assert np.array_equal(frame.image, image)
 
     asyncio.run(run())
 
