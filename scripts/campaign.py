@@ -426,8 +426,12 @@ def _fault_handled(
     kill_t: float | None,
     t_abort_s: float,
     duration_s: float,
+    last_transitions: list[str],
 ) -> bool:
-    """Whether the failsafe the daemon issue specifies for ``fault`` fired (and then what)."""
+    """Whether the failsafe the daemon issue specifies for ``fault`` fired (and then what).
+
+    ``runs``: each companion run's states as its flight log has them (the states ticks were
+    logged in); ``last_transitions``: every state the last run's supervisor entered."""
     seq = [s for run in runs for s in run]
     if fault == "target_hidden":
         if "target_lost" not in seq:
@@ -449,9 +453,12 @@ def _fault_handled(
         held = bool(np.any((t > kill_t) & (t < kill_t + 5.0) & (mode == HOLD_MODE)))
         return held and bool(RESUMED & set(runs[-1]))
     if fault == "gcs_takeover":
-        if "pilot_took_over" not in seq:
+        # The supervisor's own transitions: a pilot who takes over between two ticks (while
+        # the companion is handing back after converging) leaves no tick in the flight log.
+        if "pilot_took_over" not in last_transitions:
             return False
-        return seq[seq.index("pilot_took_over") + 1 :] == ["done"]
+        after = last_transitions[last_transitions.index("pilot_took_over") + 1 :]
+        return after == ["done"]
     raise ValueError(fault)
 
 
@@ -520,9 +527,10 @@ def judge_flight(res: Any, draw: FlightDraw, record: dict[str, Any], lim: DrawLi
         kill_t = float(logs[0][-1]["t"])  # the killed run's last logged tick
     faults = []
     durations = {f.kind: f.duration_s for f in draw.faults}
+    transitions = [tr["to"] for tr in (summary or {}).get("transitions", [])]
     for entry in record.get("injected", []):
         kind = entry["kind"]
-        ok = _fault_handled(kind, runs, truth, kill_t, lim.t_abort_s, durations[kind])
+        ok = _fault_handled(kind, runs, truth, kill_t, lim.t_abort_s, durations[kind], transitions)
         faults.append({"kind": kind, "handled": ok})
     took_over = any(f["kind"] == "gcs_takeover" for f in faults)
     s_ok = all(by[n] >= 0.0 for n in ("s1", "s2", "s3", "s4"))

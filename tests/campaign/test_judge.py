@@ -85,3 +85,31 @@ def test_a_target_lost_while_uncommanded_is_lost_to_fault(tmp_path: Path, leaves
     else:
         # The target stayed in view: not converging is the companion's failure.
         assert result["outcome"] == "not_converged" and not result["passed"]
+
+
+def test_a_pilot_taking_over_between_two_ticks_is_a_handled_takeover(tmp_path: Path) -> None:
+    # The GCS switched to POSCTL while the companion was handing back after converging: the
+    # flight log has only servoing ticks, the supervisor's transitions have the takeover.
+    lim = limits_from_profile(PROFILE)
+    draw = draw_flight(1, 0, lim, load_config(PROFILE, []).camera)
+    draw = dataclasses.replace(draw, above_w_bar=False, faults=(Fault("gcs_takeover", 1.0, 0.0),))
+    out = tmp_path / "takeover"
+    truth = [
+        [round(0.1 * i, 2), 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, OFFBOARD_MODE, 1, 50.0]
+        for i in range(10, 60)
+    ]
+    _write(out / "truth.csv", TRUTH_COLUMNS, truth)
+    cols = ["t", "state", "u1", "u2", "u3", "u4", "solve_ms"]
+    _write(out / "flight.csv", cols, [[k / 10, "servoing", 0, 0, 0, 0, 1.0] for k in range(10, 59)])
+    record = {"injected": [{"kind": "gcs_takeover", "run": 1}]}
+
+    def judged(*states: str) -> list[dict[str, object]]:
+        transitions = [{"t": 1.0 + 0.01 * k, "to": st} for k, st in enumerate(states)]
+        res = FlightResult(out, 0, False, {"transitions": transitions}, None, None, [])
+        return judge_flight(res, draw, record, lim)["faults"]
+
+    took = judged("servoing", "converged", "finishing", "pilot_took_over", "done")
+    assert took == [{"kind": "gcs_takeover", "handled": True}]
+    # Taken back after the takeover: not what the failsafe specifies.
+    again = judged("servoing", "pilot_took_over", "priming", "servoing", "done")
+    assert again == [{"kind": "gcs_takeover", "handled": False}]
