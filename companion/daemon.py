@@ -46,6 +46,7 @@ from companion.servo import (
     displacement_ned,
     horizontal_jerk_v,
     measured_accel_v,
+    plan_step,
     predict_settled,
     setpoint_for,
     state_vector,
@@ -481,12 +482,16 @@ class Companion:
             else:
                 self._solver_failures = 0
         if result is None or late:
-            u = self._plan_input(x, now_us)
+            # The plan's input for when this setpoint leaves, not for the tick's start: a late
+            # solve returns a budget later, after the follower may have moved on.
+            t_us = now_us if solved_us is None else solved_us
+            u = self._plan_input(x, t_us)
         else:
+            t_us = now_us
             u = result.u
             self._last_result = result
             self._last_result_us = now_us
-        self._apply_input(now_us, u)
+        self._apply_input(t_us, u)
         # A velocity target starts from the measured velocity: the autopilot's velocity loop
         # closes on that, not on the NMPC's lag-settled one.
         sp = self._setpoint(u, x_measured, yaw)
@@ -496,14 +501,19 @@ class Companion:
             self._pending_marks = (feat.capture_time_us, *self._feature_marks, now_us, solved_us)
             self._last_solved_frame = feat.frame_number
         self.link.set_setpoint(sp)
-        self._plan_gen += 1
-        if self._follower is not None:
-            self._follower.cancel()
-            self._follower = None
-        if result is not None and not late and result.u_pred is not None:
-            self._follower = self._spawn(self._follow_plan(result.u_pred, now_us), "plan")
-            if cfg.servo.prepare_next_solve and result.x_pred is not None:
-                self._prepare(result.x_pred[1], now_us)
+        # A late tick leaves the plan's follower running, so that the plan's later inputs
+        # still take over on time: cancelling it held this tick's input until the next tick
+        # (up to 1.2 delta, often at the input bound) and picked it by rounding, up to half
+        # a delta early.
+        if result is not None and not late:
+            self._plan_gen += 1
+            if self._follower is not None:
+                self._follower.cancel()
+                self._follower = None
+            if result.u_pred is not None:
+                self._follower = self._spawn(self._follow_plan(result.u_pred, now_us), "plan")
+                if cfg.servo.prepare_next_solve and result.x_pred is not None:
+                    self._prepare(result.x_pred[1], now_us)
         if result is not None:
             self._report(now_us, x, result)
         row.update(
@@ -584,8 +594,8 @@ class Companion:
 
     async def _follow_plan(self, u_pred: np.ndarray, t0_us: int) -> None:
         """Apply the plan's next inputs on time (t0 + k delta, autopilot clock) until a newer
-        solve replaces it: the NMPC assumed each input is held for exactly delta, and a tick
-        that comes late (a slow frame) must not stretch it."""
+        solve replaces it: the NMPC assumed each input is held for exactly delta, and neither
+        a tick that comes late (a slow frame) nor one whose solve is late may stretch it."""
         gen = self._plan_gen
         delta_us = self.profile.control.delta_s * 1e6
         for k in range(1, u_pred.shape[0]):
@@ -627,14 +637,16 @@ class Companion:
         return setpoint_for(u, x, yaw, c.output.mode, c.delta_s, c.output.hover_thrust, v_max)
 
     def _plan_input(self, x: np.ndarray, now_us: int) -> np.ndarray:
-        """The last plan's input for now (its step k = time since it was made / delta), else
-        (no plan yet, or used up) a braking hold: the local law K (x - xr) is only safe near
-        xr, and far from it would tilt hard with no regard for the target's visibility."""
+        """The last plan's input acting now (:func:`plan_step`: the one its follower applied
+        last), else (no plan yet, or used up) a braking hold: the local law K (x - xr) is only
+        safe near xr, and far from it would tilt hard with no regard for the target's
+        visibility."""
         last = self._last_result
         assert self.nmpc is not None
         if last is not None and last.u_pred is not None:
-            k = max(1, round((now_us - self._last_result_us) / 1e6 / self.profile.control.delta_s))
-            if k < last.u_pred.shape[0]:
+            delta_us = self.profile.control.delta_s * 1e6
+            k = plan_step(now_us - self._last_result_us, delta_us, last.u_pred.shape[0])
+            if k is not None:
                 return np.asarray(last.u_pred[k], dtype=float)
         return brake_input(x, self.nmpc.u_max)
 

@@ -216,6 +216,16 @@ def predict_settled(
     return step_numpy(lead, u, z_star, dt_s, 2) if dt_s > 0.0 else lead
 
 
+def plan_step(elapsed_us: float, delta_us: float, steps: int) -> int | None:
+    """Which input of a plan acts ``elapsed_us`` after the plan was made: input k is held over
+    [k delta, (k + 1) delta), so k = floor(elapsed / delta); None before the plan or once its
+    ``steps`` inputs are used up."""
+    if elapsed_us < 0 or delta_us <= 0:
+        return None
+    k = int(elapsed_us // delta_us)
+    return k if k < steps else None
+
+
 BRAKE_TIME_S = 0.5
 
 

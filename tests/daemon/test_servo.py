@@ -16,6 +16,7 @@ from companion.servo import (
     displacement_ned,
     horizontal_jerk_v,
     measured_accel_v,
+    plan_step,
     predict_settled,
     window_mean_velocity,
 )
@@ -212,6 +213,20 @@ def test_the_brake_input_opposes_the_velocity_within_u():
     u = brake_input(x, u_max)
     np.testing.assert_allclose(u, [-0.4, 0.2, -2.0, 0.0])
     assert np.all(brake_input(np.zeros(7), u_max) == 0.0)
+
+
+def test_the_plan_input_acting_is_the_one_whose_slot_has_begun():
+    # Input k is held over [k delta, (k + 1) delta): 1.6 delta after the plan, input 1 acts
+    # (rounding picked input 2, 0.4 delta early), and a plan of 4 inputs ends at 4 delta.
+    delta = 100_000
+    assert [plan_step(t, delta, 4) for t in (0, 99_999, 100_000, 160_000, 399_999)] == [
+        0,
+        0,
+        1,
+        1,
+        3,
+    ]
+    assert plan_step(400_000, delta, 4) is None and plan_step(-1, delta, 4) is None
 
 
 def test_displacement_integrates_the_velocity_samples():
