@@ -27,6 +27,7 @@ from sitl.camera.pinhole import (
 from sitl.camera.protocol import (
     HEADER,
     MAX_DATAGRAM,
+    Frame,
     FrameAssembler,
     encode_frame_datagrams,
     parse_datagram,
@@ -428,18 +429,24 @@ def test_frames_arrive_with_numbers_timestamps_and_latency(receiver: socket.sock
         assert np.abs(image.astype(int) - original.image).mean() < 2.0
 
 
+def stream_one(cam: CameraConfig, receiver: socket.socket, t: float, frame: RenderedFrame) -> Frame:
+    """Send one frame captured at ``t`` through a FrameStreamer of ``cam``; the frame received."""
+    streamer = FrameStreamer(cam)
+    try:
+        streamer.submit(t, frame)
+        assert streamer.poll(t) == 1
+        (received,) = receive_frames(receiver, 1)
+    finally:
+        streamer.close()
+    return received
+
+
 def test_large_frame_is_chunked_and_reassembles(receiver: socket.socket) -> None:
     cam = CameraConfig(binning=1, noise_std=2.0, frame_port=receiver.getsockname()[1])
     frame = CameraRenderer(cam, TARGET).render(0.5, (0.0, 0.0, -1.0), (1.0, 0.0, 0.0, 0.0))
     jpeg = encode_jpeg(frame.image, cam.jpeg_quality)
     assert len(jpeg) > 3 * 60_000
-    streamer = FrameStreamer(cam)
-    try:
-        streamer.submit(0.5, frame)
-        assert streamer.poll(0.5) == 1
-        (received,) = receive_frames(receiver, 1)
-    finally:
-        streamer.close()
+    received = stream_one(cam, receiver, 0.5, frame)
     assert received.payload == jpeg and received.capture_time_us == 500_000
     decoded = cv2.imdecode(np.frombuffer(received.payload, np.uint8), cv2.IMREAD_GRAYSCALE)
     assert decoded.shape == (1944, 2592)
@@ -499,13 +506,7 @@ def test_raw_frames_carry_the_exact_image_row_by_row(receiver: socket.socket, co
         QUIET, encoding="raw", colour=colour, frame_port=receiver.getsockname()[1]
     )
     rendered = quiet_frame(1.0, CameraRenderer(cam, TARGET))
-    streamer = FrameStreamer(cam)
-    try:
-        streamer.submit(1.0, rendered)
-        assert streamer.poll(1.0) == 1
-        (frame,) = receive_frames(receiver, 1)
-    finally:
-        streamer.close()
+    frame = stream_one(cam, receiver, 1.0, rendered)
     channels = 3 if colour else 1
     assert frame.raw_width == 648 and frame.colour == colour
     assert len(frame.payload) == 648 * 486 * channels  # 6 or 16 chunks
@@ -524,13 +525,7 @@ def test_raw_payload_must_be_whole_rows() -> None:
 
 def test_colour_frames_are_flagged_bgr(receiver: socket.socket) -> None:
     cam = dataclasses.replace(QUIET, colour=True, frame_port=receiver.getsockname()[1])
-    streamer = FrameStreamer(cam)
-    try:
-        streamer.submit(1.0, quiet_frame(1.0, CameraRenderer(cam, TARGET)))
-        streamer.poll(1.0)
-        (frame,) = receive_frames(receiver, 1)
-    finally:
-        streamer.close()
+    frame = stream_one(cam, receiver, 1.0, quiet_frame(1.0, CameraRenderer(cam, TARGET)))
     image = cv2.imdecode(np.frombuffer(frame.payload, np.uint8), cv2.IMREAD_UNCHANGED)
     assert frame.colour and image.shape == (486, 648, 3)
 
