@@ -26,13 +26,7 @@ from sitl.camera.protocol import encode_frame_datagrams
 from sitl.camera.render import RenderedFrame
 from sitl.config import CameraConfig
 
-__all__ = [
-    "FrameStreamer",
-    "MpegTsStreamer",
-    "encode_frame_datagrams",
-    "encode_jpeg",
-    "frame_payload",
-]
+__all__ = ["FrameStreamer", "MpegTsStreamer", "encode_frame_datagrams", "encode_jpeg"]
 
 log = logging.getLogger(__name__)
 
@@ -55,7 +49,7 @@ def encode_jpeg(image: np.ndarray, quality: int, colour: bool = False) -> bytes:
     return buf.tobytes()
 
 
-def frame_payload(image: np.ndarray, cam: CameraConfig) -> tuple[bytes, int]:
+def _frame_payload(image: np.ndarray, cam: CameraConfig) -> tuple[bytes, int]:
     """The wire payload of a (H, W) uint8 image in ``cam.encoding`` and the raw width (px)
     its header carries: a JPEG and 0, or the rows themselves and the image's width."""
     if cam.encoding == "raw":
@@ -104,7 +98,7 @@ class FrameStreamer:
             self.frames_dropped += 1
             return
         capture_us = round(t_capture * 1e6)
-        payload, width = frame_payload(frame.image, self._cam)
+        payload, width = _frame_payload(frame.image, self._cam)
         datagrams = encode_frame_datagrams(
             number, capture_us, payload, self._cam.colour, raw_width=width
         )
