@@ -48,7 +48,9 @@ def test_pymavlink_client_flies_takeoff_offboard_and_land(tmp_path):
         stream_for(client, 1.0, lambda: client.send_velocity(1.0, 0.0, 0.0))
         assert client.set_mode(PX4_OFFBOARD) == ACCEPTED
         lpn = stream_for(client, 4.0, lambda: client.send_velocity(1.0, 0.0, 0.0))
-        assert px4_mode(client.wait_heartbeat().custom_mode) == PX4_OFFBOARD
+        # The mode of the heartbeats seen while streaming: waiting for the next one (1 Hz)
+        # could stop the setpoints for a whole COM_OF_LOSS_T (1 s) and trip the failsafe.
+        assert px4_mode(client.last_heartbeat.custom_mode) == PX4_OFFBOARD
         assert lpn.vx == pytest.approx(1.0, abs=0.1)
         assert abs(lpn.vy) < 0.1 and abs(lpn.vz) < 0.1
 

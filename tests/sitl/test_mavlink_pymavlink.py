@@ -215,10 +215,13 @@ def test_offboard_refused_without_setpoints_then_loss_failsafe(hover):
             break
         time.sleep(0.01)
     assert client.set_mode(PX4_OFFBOARD) == ACCEPTED
-    client.wait_mode(PX4_OFFBOARD)
-    for _ in range(10):
+    # Keep streaming until a heartbeat shows OFFBOARD: waiting for it (1 Hz) without setpoints
+    # could take a whole COM_OF_LOSS_T (1 s) and trip the failsafe before it is seen.
+    client.last_heartbeat = None
+    t_mode = client.recv("ATTITUDE").time_boot_ms / 1000.0
+    while not (hb := client.last_heartbeat) or px4_mode(hb.custom_mode) != PX4_OFFBOARD:
         client.send_velocity(0.0, 0.0, 0.0)
-        time.sleep(0.01)
+        assert client.recv("ATTITUDE").time_boot_ms / 1000.0 - t_mode < 3.0, "no OFFBOARD"
     last_sent = client.recv("ATTITUDE").time_boot_ms / 1000.0
     hb = client.wait_mode(PX4_AUTO_LOITER, timeout=10)
     t_switch = client.recv("ATTITUDE").time_boot_ms / 1000.0
