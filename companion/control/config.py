@@ -94,6 +94,14 @@ class SolverConfig:
     plugins compile only the functions. ``shift_tail``: how the warm start (the last plan
     shifted one stage) fills its new last stage: ``hold`` repeats the last input,
     ``local_law`` applies ``K (x_N - xr)`` saturated to U, the candidate of Theorem 1's proof.
+    ``cold_start``: what a solve without a warm start (the first, or after a reset or a
+    failure) tries first. ``sqp``: the primary from the local law's rollout, then the backup,
+    then IPOPT. ``ipopt``: the IPOPT rescue first (needs ``rescue: ipopt``). ``auto``: ``ipopt``
+    from N = 10 on, ``sqp`` below. Full-step SQP with the indefinite exact Hessian does not
+    converge from a cold guess at N = 10 or 20 (0 of 8 starts, local-law rollout or hover;
+    12-19 ms lost), and qpOASES then took 12.6 ms at N = 10 and 124 ms at N = 20, IPOPT 8-9
+    ms. At N = 4 the SQP converged from 5 of 8 starts in 0.7-3 ms, against IPOPT's 4-8 ms
+    (measured).
     ``options`` are passed to the CasADi plugin as they are (they override the tuned
     defaults).
     """
@@ -113,8 +121,16 @@ class SolverConfig:
     # hold: with qrqp on the paper's problem local_law made p99 worse (0.49 -> 1.09 ms at
     # N = 4: its QPs then needed more active-set changes); the profiles (qpOASES) use it.
     shift_tail: Literal["hold", "local_law"] = "hold"
+    cold_start: Literal["auto", "sqp", "ipopt"] = "auto"
     cache_dir: str = "~/.cache/ibvs-companion/jit"
     options: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        rescued = self.method == "sqpmethod" and self.rescue == "ipopt" and not self.rti
+        if self.cold_start == "ipopt" and not rescued:
+            raise ProfileError(
+                "cold_start", "ipopt needs method: sqpmethod, rescue: ipopt and rti: false"
+            )
 
 
 @dataclass(frozen=True)

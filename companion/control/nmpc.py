@@ -21,9 +21,10 @@ modes: ``penalty`` (``|x_N - xr|_P^2 - eps^2 <= sigma``, sigma >= 0), ``hard``, 
 
 A solve tries, in order: the primary solver from the shifted previous solution, the primary
 from the rollout of the local law (a stale guess can stall the SQP), the backup QP solver,
-then the IPOPT rescue. :meth:`RobustNMPC.solve` never raises: when nothing converges it
-returns the last plan's next input (Theorem 1's candidate) or ``K (x - xr)`` saturated to U,
-``used_fallback=True``.
+then the IPOPT rescue; a cold start (no warm start) from N = 10 on tries the IPOPT rescue
+first (``control.solver.cold_start``). :meth:`RobustNMPC.solve` never raises: when nothing
+converges it returns the last plan's next input (Theorem 1's candidate) or ``K (x - xr)``
+saturated to U, ``used_fallback=True``.
 """
 
 from __future__ import annotations
@@ -54,6 +55,10 @@ log = logging.getLogger(__name__)
 BOUND_TOL = 1e-6  # IPOPT relaxes bounds by ~1e-8; anything beyond this is a real violation
 GAP_TOL = 1e-5
 MAX_STATE = 1e3  # beyond this a measured state is garbage, not a state to solve from
+# control.solver.cold_start auto: IPOPT first on a cold start from this horizon on (SolverConfig).
+COLD_IPOPT_FROM_N = 10
+# IPOPT's multipliers below this are an interior point's, not an active set's (its tol: 1e-8).
+INTERIOR_LAM = 1e-6
 
 
 class SolveStatus(enum.StrEnum):
@@ -755,9 +760,13 @@ class RobustNMPC:
             )
         self._warm_src: _Backend = self.backend
         spares = [(b, False) for b in (self.backup, self.rescue) if b is not None]
+        cold: tuple[tuple[_Backend, bool], ...] = ((self.backend, False), *spares)
+        auto = cfg.cold_start == "auto" and self.layout.n >= COLD_IPOPT_FROM_N
+        if self.rescue is not None and (cfg.cold_start == "ipopt" or auto):
+            cold = ((self.rescue, False), (self.backend, False), *spares[:-1])
         # The attempts of a solve (backend, from the cold start?), by "warm start available".
         self._plans: dict[bool, tuple[tuple[_Backend, bool], ...]] = {
-            False: ((self.backend, False), *spares),
+            False: cold,
             True: ((self.backend, False), (self.backend, True), *spares),
         }
         n = self.layout.n
@@ -1116,9 +1125,10 @@ class RobustNMPC:
             self._cold_start(x)
         # Attempts: the primary from the guess, the primary from the local law's rollout (a
         # stale warm start can stall the SQP where a fresh one converges), the backup QP
-        # solver, then the IPOPT rescue. IPOPT second was worse: its interior multipliers
-        # then warm the next qrqp solve badly (at N = 20, 25 of 600 solves went to IPOPT at
-        # 60-80 ms each, against 4 to qpOASES; measured).
+        # solver, then the IPOPT rescue; a cold start from N = 10 on tries IPOPT first. IPOPT
+        # second on every solve was worse: its interior multipliers then warmed the next qrqp
+        # solve badly (at N = 20, 25 of 600 solves went to IPOPT at 60-80 ms each, against 4
+        # to qpOASES; measured before they were cleaned, below).
         plan = self._plans[warm]
         iters = 0
         ok, status_text, usable = False, "", False
@@ -1147,6 +1157,13 @@ class RobustNMPC:
             w = backend.res["x"]
             cost = float(backend.res["f"][0])
             self._warm_src = backend
+            if backend is self.rescue:
+                # An interior point leaves tiny multipliers on inactive bounds and rows; as a
+                # warm start qrqp takes them for active ones and cycles (after IPOPT-first
+                # cold starts at N = 20: p99 3.7 -> 11.7 ms and 4 -> 8 backups without this).
+                for key in ("lam_x", "lam_g"):
+                    lam = backend.res[key]
+                    lam[np.abs(lam) < INTERIOR_LAM] = 0.0
         elif spare is not None:
             w, cost, status_text, backend = spare
             ok, usable = False, True

@@ -61,6 +61,7 @@ def test_paper_experiment_is_expressible() -> None:
         ({"tuning": 1}, "control.tuning"),
         ({"solver": {"qp_max_iter": 0}}, "control.solver.qp_max_iter"),
         ({"solver": {"rescue": "snopt"}}, "control.solver.rescue"),
+        ({"solver": {"cold_start": "ipopt", "rescue": "none"}}, "control.solver.cold_start"),
         (
             {"visibility": {"enabled": True, "margin_px": 60, "slack_weight": 0}},
             "control.visibility.slack_weight",

@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 
 from companion.control import closed_loop as cl
+from companion.control import design as design_mod
 from companion.control.closed_loop import PAPER_S0 as S0
 from companion.control.model import NU, X_REF
-from companion.control.nmpc import RobustNMPC, SolveStatus, with_solver
+from companion.control.nmpc import INTERIOR_LAM, RobustNMPC, SolveStatus, with_solver
 
 STEPS = 70  # 7 s: the paper's start converges in about 5 s
 U_TOL = 1e-9
@@ -221,6 +222,38 @@ def test_the_ipopt_rescue_answers_when_every_sqp_attempt_fails(paper_config, des
     a = with_rescue.solve(S0)
     assert a.status == SolveStatus.SOLVED and not a.used_fallback and a.solver == "ipopt"
     np.testing.assert_allclose(a.u, ref.solve(S0).u, atol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def n10(paper_config, profile):
+    """The paper's problem at N = 10 (interpreted: no compile for one test) and its design."""
+    cfg = dataclasses.replace(with_solver(paper_config, jit=False), horizon_s=1.0)
+    return cfg, design_mod.design(cfg, profile[1])
+
+
+def test_a_cold_start_from_n10_goes_to_ipopt_first_and_warms_the_sqp(n10, paper_nmpc) -> None:
+    cfg, d = n10
+    nmpc = RobustNMPC(cfg, d)
+    first = nmpc.solve(S0, 0.0)
+    assert first.status == SolveStatus.SOLVED and first.solver == "ipopt"
+    # Its interior multipliers were cleaned: none left between 0 and INTERIOR_LAM.
+    for key in ("lam_x", "lam_g"):
+        lam = np.abs(nmpc.rescue.res[key])
+        assert not np.any((lam > 0) & (lam < INTERIOR_LAM))
+        assert np.any(lam >= INTERIOR_LAM)  # the active ones stay
+    # The next solve, warm from IPOPT's plan, is the SQP's, with the reference's answer.
+    x1 = first.x_pred[1]
+    second = nmpc.solve(x1, cfg.delta_s)
+    assert second.status == SolveStatus.SOLVED and second.solver == nmpc.backend.label
+    ref = RobustNMPC(with_solver(cfg, method="ipopt"), d)
+    np.testing.assert_allclose(second.u, ref.solve(x1).u, atol=1e-6)
+    # cold_start: sqp keeps the old order (the SQP fails from cold here, qpOASES answers).
+    sqp_first = RobustNMPC(with_solver(cfg, cold_start="sqp"), d).solve(S0, 0.0)
+    assert sqp_first.solver == "sqpmethod/qpoases"
+    np.testing.assert_allclose(sqp_first.u, first.u, atol=1e-6)
+    # Below N = 10 (auto) a cold start is still the SQP's.
+    paper_nmpc.reset()
+    assert paper_nmpc.solve(S0).solver == paper_nmpc.backend.label
 
 
 def test_prepare_warms_the_next_solve_and_keeps_its_answer(paper_config, design) -> None:
