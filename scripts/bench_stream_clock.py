@@ -42,6 +42,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from companion.link.config import with_instance
 from companion.link.factory import make_link
 from companion.profile import load_profile
+from companion.vision.frame import WireFrame
 from companion.vision.frame_protocol import FrameReassembler
 from companion.vision.stream_clock import StreamClock
 
@@ -67,7 +68,11 @@ class Recording:
     jpeg_latency_us: list[int] = field(default_factory=list)  # arrival - capture, JPEG stream
 
 
-def read_jpeg(sock: socket.socket, clock, rec: Recording, stop: threading.Event) -> None:
+def read_jpeg(
+    sock: socket.socket, clock, rec: Recording, stop: threading.Event, sensor_px: tuple[int, int]
+) -> None:
+    """The UDP frame stream (JPEG or raw rows, as the profile sends it), decoded as the
+    companion decodes it."""
     reassembler = FrameReassembler()
     while not stop.is_set():
         try:
@@ -79,8 +84,15 @@ def read_jpeg(sock: socket.socket, clock, rec: Recording, stop: threading.Event)
             arrival = clock()
             if arrival:
                 rec.jpeg_latency_us.append(arrival - frame.capture_time_us)
-            image = cv2.imdecode(np.frombuffer(frame.payload, np.uint8), cv2.IMREAD_GRAYSCALE)
-            rec.truth[frame.frame_number] = (frame.capture_time_us, visible(image))
+            wire = WireFrame(
+                frame.payload,
+                frame.frame_number,
+                frame.capture_time_us,
+                sensor_px,
+                raw_width=frame.raw_width,
+                raw_colour=frame.colour,
+            )
+            rec.truth[frame.frame_number] = (frame.capture_time_us, visible(wire.decoded().image))
 
 
 def read_mpegts(url: str, clock, rec: Recording, stop: threading.Event) -> None:
@@ -135,7 +147,9 @@ async def record(n: int, speed: float, seconds: float, load: bool) -> Recording:
     sock.settimeout(0.2)
     threads = [
         threading.Thread(
-            target=read_jpeg, args=(sock, link.autopilot_time_us, rec, stop), daemon=True
+            target=read_jpeg,
+            args=(sock, link.autopilot_time_us, rec, stop, profile.camera.sensor_px),
+            daemon=True,
         ),
         threading.Thread(
             target=read_mpegts,

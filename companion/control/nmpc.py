@@ -759,15 +759,16 @@ class RobustNMPC:
                 self.problem, rescue_cfg, f"nmpc_ipopt_rescue_n{self.layout.n}"
             )
         self._warm_src: _Backend = self.backend
-        spares = [(b, False) for b in (self.backup, self.rescue) if b is not None]
-        cold: tuple[tuple[_Backend, bool], ...] = ((self.backend, False), *spares)
+        backup = [(self.backup, False)] if self.backup is not None else []
+        rescue = [(self.rescue, False)] if self.rescue is not None else []
         auto = cfg.cold_start == "auto" and self.layout.n >= COLD_IPOPT_FROM_N
-        if self.rescue is not None and (cfg.cold_start == "ipopt" or auto):
-            cold = ((self.rescue, False), (self.backend, False), *spares[:-1])
+        ipopt_first = bool(rescue) and (cfg.cold_start == "ipopt" or auto)
         # The attempts of a solve (backend, from the cold start?), by "warm start available".
         self._plans: dict[bool, tuple[tuple[_Backend, bool], ...]] = {
-            False: cold,
-            True: ((self.backend, False), (self.backend, True), *spares),
+            False: (*rescue, (self.backend, False), *backup)
+            if ipopt_first
+            else ((self.backend, False), *backup, *rescue),
+            True: ((self.backend, False), (self.backend, True), *backup, *rescue),
         }
         n = self.layout.n
         self._ro_in = np.zeros(NX)
