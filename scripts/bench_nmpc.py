@@ -9,15 +9,22 @@ slows every configuration alike, and no solver runs on a cache its own last call
 flight). Dual mode is off here so that every step is a solve (600 per configuration). Times
 are wall times of the whole ``RobustNMPC.solve`` call (Python included), with the garbage
 collector paused.
+A row marked "prepared" also calls ``RobustNMPC.prepare`` after each solve, from the state its
+plan predicts for the next step, as the daemon flies (``servo.prepare_next_solve``): its times
+are still those of ``solve()`` (the call on the path from frame to setpoint, warm-started from
+the prepared solution instead of the shifted plan), and the preparations' own times, spent
+while the loop waits for the next frame, are printed below the table.
 
 DEFAULT is :class:`SolverConfig` as it stands (no profile overrides) on the paper's problem
 (no real-image rows); PROFILE is the SITL profile's control section as it flies (real-image
 rows on, soft). Prints one table (a block per problem, each speed-up against its block's
 reference) and, as its last line, one JSON object: for DEFAULT at N = 4 ``median_ms``,
 ``p99_ms``, ``max_ms``, ``ipopt_median_ms`` (the reference), ``speedup_vs_ipopt``,
-``max_du_vs_ipopt``; ``p99_ms_n20`` (DEFAULT at N = 20); for PROFILE ``vis_median_ms``,
-``vis_p99_ms``, ``vis_max_ms``, ``vis_speedup_vs_ipopt``, ``vis_max_du_vs_ipopt`` and
-``vis_max_slack_px`` (largest visibility slack of any of its plans, px).
+``max_du_vs_ipopt``; ``p99_ms_n20`` (DEFAULT at N = 20); ``p99_ms_n20_prepared`` and
+``prepare_p99_ms_n20`` (the prepared DEFAULT at N = 20: its solves, its preparations); for
+PROFILE ``vis_median_ms``, ``vis_p99_ms``, ``vis_max_ms``, ``vis_speedup_vs_ipopt``,
+``vis_max_du_vs_ipopt`` and ``vis_max_slack_px`` (largest visibility slack of any of its
+plans, px).
 
 Usage: PYTHONPATH=. .venv/bin/python scripts/bench_nmpc.py [--seeds 4] [--steps 150]
 """
@@ -66,6 +73,8 @@ class Stats:
     slack_px: list[float] = field(default_factory=list)
     fallbacks: int = 0
     backup: int = 0  # solves whose input came from the backup QP solver or the IPOPT rescue
+    prepare: bool = False  # prepare() the next solve after each one, as the daemon flies
+    prep_times: list[float] = field(default_factory=list)
 
     def row(self, problem: str, ref_median: float) -> str:
         if self.nmpc is None:
@@ -99,13 +108,18 @@ HEADER = (
 )
 
 
-def build(name: str, config: ControlConfig, design: design_mod.Design) -> Stats:
+def build(
+    name: str, config: ControlConfig, design: design_mod.Design, prepare: bool = False
+) -> Stats:
     t0 = time.perf_counter()
     try:
         nmpc = RobustNMPC(config, design)
     except Exception as exc:  # a plugin that cannot build this problem is a result too
         return Stats(name, None, error=f"{type(exc).__name__}: {exc}".replace("\n", " "))
-    return Stats(name, nmpc, build_s=time.perf_counter() - t0)
+    return Stats(name, nmpc, build_s=time.perf_counter() - t0, prepare=prepare)
+
+
+PREPARED = "DEFAULT, prepared between solves"
 
 
 def run_interleaved(
@@ -138,6 +152,10 @@ def run_interleaved(
                     s.slack_px.append(o.visibility_slack_px)
                     s.fallbacks += o.used_fallback
                     s.backup += bool(o.solver) and o.solver != s.nmpc.backend.label
+                    if s.prepare and o.x_pred is not None:
+                        t1 = time.perf_counter()
+                        s.nmpc.prepare(o.x_pred[1], t + config.delta_s)
+                        s.prep_times.append(time.perf_counter() - t1)
                 return r
 
             cl.simulate(
@@ -228,19 +246,22 @@ def main(argv: list[str]) -> int:
         ("RTI: sqpmethod/qrqp 1 iteration", {"rti": True, "backup_qpsol": "none"}),
     ]
     others = [build(name, with_solver(base, **kw), design4) for name, kw in configs]
+    others.insert(1, build(PREPARED, base, design4, prepare=True))
     run_interleaved(ref, others, base, args.seeds, args.steps)
     table += rows("N=4", ref, others)
     default4 = others[0].summary()
     ref4 = float(np.median(ref.times)) * 1e3
 
     # ---------------------------------------------------------------- N = 10, 20
-    p99_n20 = float("nan")
+    p99_n20 = p99_n20_prepared = prepare_p99_n20 = float("nan")
+    prepared = [("N=4", others[1])]
     for n in (10, 20):
         cfg = paper_problem(control, n)
         d = design_mod.design(cfg, z_star)
         ref_n = build("opti + ipopt defaults", with_solver(cfg, method="opti_ipopt", jit=False), d)
         oth = [
             build("DEFAULT sqpmethod/qrqp whole C (qpoases, ipopt)", cfg, d),
+            build(PREPARED, cfg, d, prepare=True),
             build(
                 "sqpmethod/hpipm, no backup",
                 with_solver(cfg, qpsol="hpipm", backup_qpsol="none"),
@@ -252,6 +273,9 @@ def main(argv: list[str]) -> int:
         table += rows(f"N={n}", ref_n, oth)
         if n == 20:
             p99_n20 = oth[0].summary()["p99_ms"]
+            p99_n20_prepared = oth[1].summary()["p99_ms"]
+            prepare_p99_n20 = float(np.percentile(oth[1].prep_times, 99)) * 1e3
+        prepared += [(f"N={n}", oth[1])]
 
     # ---------------------------------------------------------------- real-image visibility
     vis_base = dataclasses.replace(control, dual_mode=False)
@@ -296,6 +320,14 @@ def main(argv: list[str]) -> int:
         "\nfb: solves that fell back (no usable solution); bkp: solves answered by the backup "
         "QP solver or the IPOPT rescue; slack px: largest visibility slack of a plan."
     )
+    for problem, s in prepared:
+        if s.prep_times:
+            p = np.array(s.prep_times) * 1e3
+            print(
+                f"{problem} {PREPARED}: its {p.size} preparations (off the frame path) "
+                f"took {np.median(p):.3f} / {np.percentile(p, 99):.3f} / {p.max():.3f} ms "
+                "(median / p99 / max)."
+            )
     margins = visibility_margins(control, design4)
     print(
         "\nWorst target point outside the real image (px, < 0 = inside), nominal closed loop "
@@ -311,6 +343,8 @@ def main(argv: list[str]) -> int:
         "speedup_vs_ipopt": round(ref4 / default4["median_ms"], 1),
         "max_du_vs_ipopt": float(f"{default4['max_du']:.3g}"),
         "p99_ms_n20": round(p99_n20, 4),
+        "p99_ms_n20_prepared": round(p99_n20_prepared, 4),
+        "prepare_p99_ms_n20": round(prepare_p99_n20, 4),
         "vis_median_ms": round(profile4["median_ms"], 4),
         "vis_p99_ms": round(profile4["p99_ms"], 4),
         "vis_max_ms": round(profile4["max_ms"], 4),
