@@ -187,6 +187,13 @@ def paper_problem(control: ControlConfig, n: int) -> ControlConfig:
     )
 
 
+def own_cache_dir(config: ControlConfig, tag: str) -> str:
+    """A cache directory of its own, for a row that would otherwise load DEFAULT's generated
+    library and so run on code and static work memory that DEFAULT has just warmed, which no
+    single controller in flight gets."""
+    return str(Path(config.solver.cache_dir).expanduser() / f"bench-{tag}")
+
+
 def with_visibility(control: ControlConfig, **changes: object) -> ControlConfig:
     return dataclasses.replace(
         control, visibility=dataclasses.replace(control.visibility, **changes)
@@ -236,17 +243,23 @@ def main(argv: list[str]) -> int:
     )
     configs = [
         ("DEFAULT sqpmethod/qrqp whole C (qpoases, ipopt)", {}),
+        (PREPARED, {"cache_dir": own_cache_dir(base, "prep")}),
         ("sqpmethod/qrqp, jit functions only", {"generate_solver": False}),
         ("sqpmethod/qrqp, no jit", {"jit": False}),
-        ("sqpmethod/qrqp, no backup, no rescue", {"backup_qpsol": "none", "rescue": "none"}),
+        (
+            "sqpmethod/qrqp, no backup, no rescue",
+            {"backup_qpsol": "none", "rescue": "none", "cache_dir": own_cache_dir(base, "nb")},
+        ),
         ("sqpmethod/qrqp, tol 1e-6", {"tol": 1e-6}),
         ("sqpmethod/qpoases", {"qpsol": "qpoases"}),
         ("sqpmethod/hpipm, no backup", {"qpsol": "hpipm", "backup_qpsol": "none"}),
         ("ipopt tuned, jit", {"method": "ipopt"}),
         ("RTI: sqpmethod/qrqp 1 iteration", {"rti": True, "backup_qpsol": "none"}),
     ]
-    others = [build(name, with_solver(base, **kw), design4) for name, kw in configs]
-    others.insert(1, build(PREPARED, base, design4, prepare=True))
+    others = [
+        build(name, with_solver(base, **kw), design4, prepare=name == PREPARED)
+        for name, kw in configs
+    ]
     run_interleaved(ref, others, base, args.seeds, args.steps)
     table += rows("N=4", ref, others)
     default4 = others[0].summary()
@@ -261,7 +274,9 @@ def main(argv: list[str]) -> int:
         ref_n = build("opti + ipopt defaults", with_solver(cfg, method="opti_ipopt", jit=False), d)
         oth = [
             build("DEFAULT sqpmethod/qrqp whole C (qpoases, ipopt)", cfg, d),
-            build(PREPARED, cfg, d, prepare=True),
+            build(
+                PREPARED, with_solver(cfg, cache_dir=own_cache_dir(cfg, "prep")), d, prepare=True
+            ),
             build(
                 "sqpmethod/hpipm, no backup",
                 with_solver(cfg, qpsol="hpipm", backup_qpsol="none"),
