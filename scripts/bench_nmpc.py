@@ -9,11 +9,13 @@ slows every configuration alike, and no solver runs on a cache its own last call
 flight). Dual mode is off here so that every step is a solve (600 per configuration). Times
 are wall times of the whole ``RobustNMPC.solve`` call (Python included), with the garbage
 collector paused.
-A row marked "prepared" also calls ``RobustNMPC.prepare`` after each solve, from the state its
-plan predicts for the next step, as the daemon flies (``servo.prepare_next_solve``): its times
-are still those of ``solve()`` (the call on the path from frame to setpoint, warm-started from
-the prepared solution instead of the shifted plan), and the preparations' own times, spent
-while the loop waits for the next frame, are printed below the table.
+
+The row "DEFAULT, prepared between solves" also calls ``RobustNMPC.prepare`` after each solve,
+from the state its plan predicts for the next step, as the daemon flies
+(``servo.prepare_next_solve``). Its times are still those of ``solve()``, the call on the path
+from frame to setpoint, warm-started from the prepared solution instead of the shifted plan;
+the preparations' own times, spent while the loop waits for the next frame, are printed below
+the table. It and the no-backup row load a compiled copy of their own (:func:`own_cache_dir`).
 
 DEFAULT is :class:`SolverConfig` as it stands (no profile overrides) on the paper's problem
 (no real-image rows); PROFILE is the SITL profile's control section as it flies (real-image
