@@ -124,6 +124,12 @@ def build(
 PREPARED = "DEFAULT, prepared between solves"
 
 
+def build_prepared(config: ControlConfig, design: design_mod.Design) -> Stats:
+    """The DEFAULT row prepared between solves, on a compiled copy of its own."""
+    own = with_solver(config, cache_dir=own_cache_dir(config, "prep"))
+    return build(PREPARED, own, design, prepare=True)
+
+
 def run_interleaved(
     ref: Stats, others: list[Stats], config: ControlConfig, seeds: int, steps: int
 ) -> None:
@@ -245,7 +251,6 @@ def main(argv: list[str]) -> int:
     )
     configs = [
         ("DEFAULT sqpmethod/qrqp whole C (qpoases, ipopt)", {}),
-        (PREPARED, {"cache_dir": own_cache_dir(base, "prep")}),
         ("sqpmethod/qrqp, jit functions only", {"generate_solver": False}),
         ("sqpmethod/qrqp, no jit", {"jit": False}),
         (
@@ -258,10 +263,9 @@ def main(argv: list[str]) -> int:
         ("ipopt tuned, jit", {"method": "ipopt"}),
         ("RTI: sqpmethod/qrqp 1 iteration", {"rti": True, "backup_qpsol": "none"}),
     ]
-    others = [
-        build(name, with_solver(base, **kw), design4, prepare=name == PREPARED)
-        for name, kw in configs
-    ]
+    others = [build(name, with_solver(base, **kw), design4) for name, kw in configs]
+    prepared4 = build_prepared(base, design4)
+    others.insert(1, prepared4)
     run_interleaved(ref, others, base, args.seeds, args.steps)
     table += rows("N=4", ref, others)
     default4 = others[0].summary()
@@ -269,16 +273,15 @@ def main(argv: list[str]) -> int:
 
     # ---------------------------------------------------------------- N = 10, 20
     p99_n20 = p99_n20_prepared = prepare_p99_n20 = float("nan")
-    prepared = [("N=4", others[1])]
+    prepared = [("N=4", prepared4)]
     for n in (10, 20):
         cfg = paper_problem(control, n)
         d = design_mod.design(cfg, z_star)
         ref_n = build("opti + ipopt defaults", with_solver(cfg, method="opti_ipopt", jit=False), d)
+        prep = build_prepared(cfg, d)
         oth = [
             build("DEFAULT sqpmethod/qrqp whole C (qpoases, ipopt)", cfg, d),
-            build(
-                PREPARED, with_solver(cfg, cache_dir=own_cache_dir(cfg, "prep")), d, prepare=True
-            ),
+            prep,
             build(
                 "sqpmethod/hpipm, no backup",
                 with_solver(cfg, qpsol="hpipm", backup_qpsol="none"),
@@ -290,9 +293,9 @@ def main(argv: list[str]) -> int:
         table += rows(f"N={n}", ref_n, oth)
         if n == 20:
             p99_n20 = oth[0].summary()["p99_ms"]
-            p99_n20_prepared = oth[1].summary()["p99_ms"]
-            prepare_p99_n20 = float(np.percentile(oth[1].prep_times, 99)) * 1e3
-        prepared += [(f"N={n}", oth[1])]
+            p99_n20_prepared = prep.summary()["p99_ms"]
+            prepare_p99_n20 = float(np.percentile(prep.prep_times, 99)) * 1e3
+        prepared += [(f"N={n}", prep)]
 
     # ---------------------------------------------------------------- real-image visibility
     vis_base = dataclasses.replace(control, dual_mode=False)
