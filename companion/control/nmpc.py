@@ -562,6 +562,32 @@ def _count_iterations(source: str) -> str:
     return source[:at] + head + source[at:] + getter
 
 
+# qrqp's acceptable dual error in its line search, as CasADi 3.8 generates it.
+_QRQP_EDU = "d->edu = casadi_fmax(d->du, (0.5 * p->dual_inf_tol / p->constr_viol_tol) * d->pr);"
+_QRQP_EDU_FLOOR = "d->edu = casadi_fmax(d->edu, 0.5 * p->dual_inf_tol);"
+
+
+def _floor_dual_blocking(source: str) -> str:
+    """``source`` with qrqp's acceptable dual error in the line search kept at least half its
+    dual tolerance; unchanged (and logged) when the anchor is not there exactly once.
+
+    qrqp lets a step raise |du| only up to the current |du|. Once |du| is at round-off (1e-9,
+    far below the 1e-6 tolerance), any step blocks on round-off: qrqp then enforces a bound
+    "to reduce |du|", the KKT system turns singular, it drops the bound "for regularity", and
+    so on to its iteration limit (traced at N = 20: 20 such iterations, 2 ms for a solve with
+    no active-set change). With the floor the same solve takes 0.5 ms and returns the same
+    solution; N = 20 solves over 2 ms went from 17-27 to 12 of 600 (measured)."""
+    if source.count(_QRQP_EDU) != 1:
+        log.warning("qrqp's line search not found in the generated code: left as generated")
+        return source
+    return source.replace(_QRQP_EDU, f"{_QRQP_EDU}\n  {_QRQP_EDU_FLOOR}")
+
+
+def _edit_generated(source: str) -> str:
+    """The generated solver's source with both edits (iteration count, dual blocking)."""
+    return _floor_dual_blocking(_count_iterations(source))
+
+
 class _GeneratedBackend:
     """sqpmethod + qrqp generated whole as C (the SQP loop and the QP solver compiled, no
     CasADi C++ on the call path), with a compiled KKT check beside it.
@@ -569,7 +595,8 @@ class _GeneratedBackend:
     The generated solver returns no statistics: success is judged as CasADi's sqpmethod
     judges it (primal violation and the Lagrangian's gradient, inf-norms, both <= tol at the
     returned point), by a second generated function; the iteration count comes from an edit
-    of the generated source (:func:`_count_iterations`). Raises RuntimeError when this
+    of the generated source (:func:`_count_iterations`), which also keeps qrqp's line search
+    from cycling at round-off (:func:`_floor_dual_blocking`). Raises RuntimeError when this
     machine cannot compile it (the caller then uses :class:`_NlpsolBackend`).
     """
 
@@ -591,9 +618,7 @@ class _GeneratedBackend:
             [w, p, lbx, ubx, lbg, ubg, lam_x, lam_g],
             [ca.mmax(viol), ca.norm_inf(grad)],
         )
-        lib = generated_solver_library(
-            [solver, kkt], f"{name}_gen", cfg.cache_dir, _count_iterations
-        )
+        lib = generated_solver_library([solver, kkt], f"{name}_gen", cfg.cache_dir, _edit_generated)
         if lib is None:
             raise RuntimeError("the generated solver could not be compiled")
         self.solver = ca.external(name, str(lib))

@@ -7,6 +7,7 @@ import logging
 import numpy as np
 
 from companion.control import jit
+from companion.control import nmpc as nmpc_mod
 from companion.control.closed_loop import PAPER_S0 as S0
 from companion.control.nmpc import RobustNMPC, with_solver
 
@@ -42,3 +43,36 @@ def test_failing_compiler_falls_back(paper_config, design, tmp_path, monkeypatch
     nmpc = RobustNMPC(with_solver(paper_config, cache_dir=str(tmp_path)), design)
     assert not nmpc.compiled
     assert nmpc.solve(S0).status == "solved"
+
+
+def test_generated_qrqp_line_search_gets_its_dual_floor(
+    paper_config, design, tmp_path, monkeypatch, caplog
+) -> None:
+    """The anchor of the round-off fix is in what this CasADi generates, and the edit lands
+    right after it (a CasADi that moved it would leave qrqp cycling, only logged)."""
+    seen: list[tuple[str, str]] = []
+    floor = nmpc_mod._floor_dual_blocking
+
+    def spy(source: str) -> str:
+        out = floor(source)
+        seen.append((source, out))
+        return out
+
+    monkeypatch.setattr(nmpc_mod, "_floor_dual_blocking", spy)
+    with caplog.at_level(logging.WARNING, logger="companion.control.nmpc"):
+        nmpc = RobustNMPC(with_solver(paper_config, cache_dir=str(tmp_path)), design)
+    assert len(seen) == 1 and not caplog.records
+    source, out = seen[0]
+    anchor = nmpc_mod._QRQP_EDU
+    assert source.count(anchor) == 1
+    assert f"{anchor}\n  {nmpc_mod._QRQP_EDU_FLOOR}" in out
+    assert out.replace(f"\n  {nmpc_mod._QRQP_EDU_FLOOR}", "") == source
+    assert nmpc.solve(S0).status == "solved"
+
+
+def test_dual_floor_leaves_unknown_source_alone(caplog) -> None:
+    with caplog.at_level(logging.WARNING, logger="companion.control.nmpc"):
+        assert nmpc_mod._floor_dual_blocking("int main(void) { return 0; }\n") == (
+            "int main(void) { return 0; }\n"
+        )
+    assert any("line search" in r.message for r in caplog.records)
