@@ -576,7 +576,8 @@ def _floor_dual_blocking(source: str) -> str:
     "to reduce |du|", the KKT system turns singular, it drops the bound "for regularity", and
     so on to its iteration limit (traced at N = 20: 20 such iterations, 2 ms for a solve with
     no active-set change). With the floor the same solve takes 0.5 ms and returns the same
-    solution; N = 20 solves over 2 ms went from 17-27 to 12 of 600 (measured)."""
+    solution; at N = 20, solves over 2 ms went from 23 to 12 of 600 (both builds interleaved
+    on the same states; inputs equal to 1e-11), at N = 4 and 10 nothing changed (measured)."""
     if source.count(_QRQP_EDU) != 1:
         log.warning("qrqp's line search not found in the generated code: left as generated")
         return source
