@@ -86,7 +86,8 @@ class SolverConfig:
     but its line search converges where full-step SQP cycles, e.g. on plans far outside the
     image under soft visibility rows); ``none`` disables it.
     ``max_iter`` bounds the SQP iterations (few: a failing attempt should hand over early),
-    ``qp_max_iter`` qrqp's iterations per QP (null: ``max(20, 200 // N)``, 50 at N = 4).
+    ``qp_max_iter`` qrqp's iterations per QP (null: ``200 // N`` below N = 10, 50 at N = 4;
+    10 from N = 10 on).
     ``jit`` compiles the problem's functions with gcc (cached under ``cache_dir``); without a
     compiler it falls back to the interpreted path with a logged warning. With ``jit`` and
     ``generate_solver``, sqpmethod with qrqp is generated whole as C (the SQP loop and the QP

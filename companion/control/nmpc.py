@@ -381,10 +381,13 @@ def _nlpsol_options(cfg: SolverConfig, structure: dict[str, Any]) -> tuple[str, 
             tol = {f"res_{r}_max": 1e-8 for r in "gbdm"}
             qp_opts |= structure | {"hpipm": {"iter_max": 30} | tol}
         if cfg.qpsol == "qrqp":
+            n = structure["N"]
             # A QP that needs many active-set changes is cycling on a degenerate, indefinite
             # QP; the SQP iteration (or the backup) recovers sooner than qrqp's default of
             # 1000 would: 50 at N = 4 (a stalled solve took 3.5 ms, not 6.5 ms with 100, same
-            # p99), 20 at N = 10 and 20 (N = 20 p99 5 ms, not 13 ms with 100).
+            # p99); from N = 10 on 10 (with the generated solver's dual floor, interleaved
+            # with 20: N = 20 p99 3.0-3.2 against 3.7-3.9 ms, N = 10 1.38 against 1.58 ms,
+            # same inputs; 100 had made the N = 20 p99 13 ms).
             # min_lam: a multiplier below 1e-10 counts as inactive, so qrqp no longer cycles
             # on degenerate active sets after a warm start (the stalls of 3.5-6.5 ms went);
             # tolerances 1e-6 (default 1e-8; the SQP's own tol stays 1e-8): p99 0.88 -> 0.56
@@ -394,7 +397,7 @@ def _nlpsol_options(cfg: SolverConfig, structure: dict[str, Any]) -> tuple[str, 
                 "print_iter": False,
                 "print_header": False,
                 "print_info": False,
-                "max_iter": cfg.qp_max_iter or max(20, 200 // structure["N"]),
+                "max_iter": cfg.qp_max_iter or (10 if n >= 10 else 200 // n),
                 "min_lam": 1e-10,
                 "dual_inf_tol": 1e-6,
                 "constr_viol_tol": 1e-6,
