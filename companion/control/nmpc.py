@@ -55,8 +55,9 @@ log = logging.getLogger(__name__)
 BOUND_TOL = 1e-6  # IPOPT relaxes bounds by ~1e-8; anything beyond this is a real violation
 GAP_TOL = 1e-5
 MAX_STATE = 1e3  # beyond this a measured state is garbage, not a state to solve from
-# control.solver.cold_start auto: IPOPT first on a cold start from this horizon on (SolverConfig).
-COLD_IPOPT_FROM_N = 10
+# Long horizons (N >= this): a cold start tries IPOPT first (control.solver.cold_start auto)
+# and qrqp gets 10 iterations per QP (qp_max_iter null); see SolverConfig.
+LONG_HORIZON_N = 10
 # IPOPT's multipliers below this are an interior point's, not an active set's (its tol: 1e-8).
 INTERIOR_LAM = 1e-6
 
@@ -397,7 +398,7 @@ def _nlpsol_options(cfg: SolverConfig, structure: dict[str, Any]) -> tuple[str, 
                 "print_iter": False,
                 "print_header": False,
                 "print_info": False,
-                "max_iter": cfg.qp_max_iter or (10 if n >= 10 else 200 // n),
+                "max_iter": cfg.qp_max_iter or (10 if n >= LONG_HORIZON_N else 200 // n),
                 "min_lam": 1e-10,
                 "dual_inf_tol": 1e-6,
                 "constr_viol_tol": 1e-6,
@@ -790,7 +791,7 @@ class RobustNMPC:
         self._warm_src: _Backend = self.backend
         backup = [(self.backup, False)] if self.backup is not None else []
         rescue = [(self.rescue, False)] if self.rescue is not None else []
-        auto = cfg.cold_start == "auto" and self.layout.n >= COLD_IPOPT_FROM_N
+        auto = cfg.cold_start == "auto" and self.layout.n >= LONG_HORIZON_N
         ipopt_first = bool(rescue) and (cfg.cold_start == "ipopt" or auto)
         # The attempts of a solve (backend, from the cold start?), by "warm start available".
         self._plans: dict[bool, tuple[tuple[_Backend, bool], ...]] = {
