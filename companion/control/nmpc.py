@@ -30,7 +30,6 @@ saturated to U, ``used_fallback=True``.
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import enum
 import logging
 import math
@@ -495,7 +494,7 @@ def _buffers(problem: _Problem) -> tuple[dict[str, np.ndarray], dict[str, np.nda
         "g": np.zeros(lay.ng),
         "lam_x": np.zeros(lay.nw),
         "lam_g": np.zeros(lay.ng),
-        "lam_p": np.zeros(NX),
+        "lam_p": np.zeros(NX),  # the generated solver's report (_report_convergence)
     }
     return args, res
 
@@ -542,28 +541,31 @@ class _NlpsolBackend:
         )
 
 
-# Edits that make the generated SQP loop report its iteration count (it keeps it in a local).
-_ITER_DECL = "casadi_int iter_count=0;"
-_ITER_STEP = "iter_count++;"
-_ITER_GLOBAL = "nmpc_sqp_iterations"
+# The generated sqpmethod returns no statistics, and with calc_lam_p off it copies its lam_p
+# output onto itself; that slot then carries the loop's own convergence figures.
+_LAM_P_COPY = f"if (d_nlp.lam_p) casadi_copy(d_nlp.lam_p, {NX}, d_nlp.lam_p);"
+_SQP_REPORT = """if (d_nlp.lam_p) {
+    casadi_int i_nan;
+    casadi_real nan = 0;
+    for (i_nan = 0; i_nan < p_nlp.nx + p_nlp.ng; ++i_nan) {
+      nan += (d_nlp.z[i_nan] - d_nlp.z[i_nan]) + (d_nlp.lam[i_nan] - d_nlp.lam[i_nan]);
+    }
+    d_nlp.lam_p[0] = iter_count;
+    d_nlp.lam_p[1] = pr_inf + nan;
+    d_nlp.lam_p[2] = du_inf + nan;
+  }"""
 
 
-def _count_iterations(source: str) -> str:
-    """``source`` with the SQP loop's count kept in a global and an exported getter
-    (``<_ITER_GLOBAL>()``); unchanged when the anchors are not there exactly once (another
-    CasADi's generator), and then the iterations read as -1."""
-    if source.count(_ITER_DECL) != 1 or source.count(_ITER_STEP) != 1:
-        return source
-    source = source.replace(_ITER_DECL, f"{_ITER_DECL}\n  {_ITER_GLOBAL}_last = 0;")
-    source = source.replace(_ITER_STEP, f"{_ITER_STEP}\n    {_ITER_GLOBAL}_last = iter_count;")
-    # The global goes right before the solver's function, which uses it.
-    at = source.rfind("\nstatic int ", 0, source.index(_ITER_DECL)) + 1
-    head = f"static casadi_int {_ITER_GLOBAL}_last = 0;\n"
-    getter = (
-        f"\nCASADI_SYMBOL_EXPORT long long {_ITER_GLOBAL}(void) "
-        f"{{ return (long long) {_ITER_GLOBAL}_last; }}\n"
-    )
-    return source[:at] + head + source[at:] + getter
+def _report_convergence(source: str) -> str:
+    """``source`` with the SQP's figures written into its ``lam_p`` output: (iterations,
+    primal infeasibility, dual infeasibility), the two infinity norms the loop tested last,
+    at the point it returns. Both are NaN unless every value of x, g and the multipliers is
+    finite: CasADi's norms use fmax, which skips NaN, so a NaN iterate passed the loop's test
+    (and a KKT check built from the same norms) as converged. Raises RuntimeError when the
+    line is not there exactly once (another CasADi's generator)."""
+    if source.count(_LAM_P_COPY) != 1:
+        raise RuntimeError("the generated SQP's lam_p line was not found")
+    return source.replace(_LAM_P_COPY, _SQP_REPORT)
 
 
 # qrqp's acceptable dual error in its line search, as CasADi 3.8 generates it.
@@ -589,77 +591,46 @@ def _floor_dual_blocking(source: str) -> str:
 
 
 def _edit_generated(source: str) -> str:
-    """The generated solver's source with both edits (iteration count, dual blocking)."""
-    return _floor_dual_blocking(_count_iterations(source))
+    """The generated solver's source with both edits (its report, qrqp's dual blocking)."""
+    return _floor_dual_blocking(_report_convergence(source))
 
 
 class _GeneratedBackend:
     """sqpmethod + qrqp generated whole as C (the SQP loop and the QP solver compiled, no
-    CasADi C++ on the call path), with a compiled KKT check beside it.
+    CasADi C++ on the call path).
 
-    The generated solver returns no statistics: success is judged as CasADi's sqpmethod
-    judges it (primal violation and the Lagrangian's gradient, inf-norms, both <= tol at the
-    returned point), by a second generated function; the iteration count comes from an edit
-    of the generated source (:func:`_count_iterations`), which also keeps qrqp's line search
-    from cycling at round-off (:func:`_floor_dual_blocking`). Raises RuntimeError when this
-    machine cannot compile it (the caller then uses :class:`_NlpsolBackend`).
+    The generated solver returns no statistics: an edit of its source
+    (:func:`_report_convergence`) writes its iteration count and the primal and dual
+    infeasibility it tested last into its ``lam_p`` output, and success is judged there as
+    CasADi's sqpmethod judges it (both <= tol); another keeps qrqp's line search from cycling
+    at round-off (:func:`_floor_dual_blocking`). Raises RuntimeError when this machine cannot
+    compile it (the caller then uses :class:`_NlpsolBackend`).
     """
 
     def __init__(self, problem: _Problem, cfg: SolverConfig, name: str):
         plugin, opts = _nlpsol_options(cfg, problem.structure)
         with _quiet_stdout():
             solver = ca.nlpsol(name, plugin, problem.nlp, opts | {"calc_lam_p": False})
-        nlp = problem.nlp
-        w, p = nlp["x"], nlp["p"]
-        g = nlp["g"]
-        nw, ng = w.shape[0], g.shape[0]
-        lbx, ubx = ca.SX.sym("lbx", nw), ca.SX.sym("ubx", nw)
-        lbg, ubg = ca.SX.sym("lbg", ng), ca.SX.sym("ubg", ng)
-        lam_x, lam_g = ca.SX.sym("lam_x", nw), ca.SX.sym("lam_g", ng)
-        grad = ca.gradient(nlp["f"] + ca.dot(lam_g, g), w) + lam_x
-        viol = ca.vertcat(lbx - w, w - ubx, lbg - g, g - ubg, 0)
-        kkt = ca.Function(
-            f"{name}_kkt",
-            [w, p, lbx, ubx, lbg, ubg, lam_x, lam_g],
-            [ca.mmax(viol), ca.norm_inf(grad)],
-        )
-        lib = generated_solver_library([solver, kkt], f"{name}_gen", cfg.cache_dir, _edit_generated)
+        lib = generated_solver_library([solver], f"{name}_gen", cfg.cache_dir, _edit_generated)
         if lib is None:
             raise RuntimeError("the generated solver could not be compiled")
         self.solver = ca.external(name, str(lib))
-        self.kkt = ca.external(kkt.name(), str(lib))
-        try:
-            self._iterations = getattr(ctypes.CDLL(str(lib)), _ITER_GLOBAL)
-            self._iterations.restype = ctypes.c_longlong
-        except AttributeError:
-            self._iterations = None
         self.tol = cfg.tol
         self.label = f"{plugin}/{cfg.qpsol}"
         self.compiled = True
         self.args, self.res = _buffers(problem)
         self.buf, self.trigger = _bound(self.solver, self.args, self.res)
-        self._pr_inf, self._du_inf = np.zeros(1), np.zeros(1)
-        self.kbuf, self.ktrigger = self.kkt.buffer()
-        r, a = self.res, self.args
-        for i, arr in enumerate(
-            (r["x"], a["p"], a["lbx"], a["ubx"], a["lbg"], a["ubg"], r["lam_x"], r["lam_g"])
-        ):
-            self.kbuf.set_arg(i, memoryview(arr))
-        self.kbuf.set_res(0, memoryview(self._pr_inf))
-        self.kbuf.set_res(1, memoryview(self._du_inf))
 
     def run(self) -> tuple[bool, str, int]:
         try:
             self.trigger()
         except RuntimeError as exc:  # a nonzero return (a failed QP): the next attempt runs
             return False, f"generated solver failed: {exc}", -1
-        iters = int(self._iterations()) if self._iterations is not None else -1
-        self.ktrigger()
-        pr_inf, du_inf = self._pr_inf[0], self._du_inf[0]
+        iters, pr_inf, du_inf = self.res["lam_p"][:3].tolist()
         # NaN fails both comparisons.
         if pr_inf < self.tol and du_inf < self.tol:
-            return True, "Solve_Succeeded", iters
-        return False, f"not converged (primal {pr_inf:.1e}, dual {du_inf:.1e})", iters
+            return True, "Solve_Succeeded", int(iters)
+        return False, f"not converged (primal {pr_inf:.1e}, dual {du_inf:.1e})", int(iters)
 
 
 class _OptiBackend:
@@ -760,6 +731,7 @@ class RobustNMPC:
                 f"control config ({want}): run `companion design --profile ...`"
             )
         self.u_max = config.bounds.u_max
+        self._u_min = -self.u_max
         cfg = config.solver
         hpipm = cfg.method == "sqpmethod" and "hpipm" in (cfg.qpsol, cfg.backup_qpsol)
         self.problem = _Problem(
@@ -825,13 +797,34 @@ class RobustNMPC:
         self._sigma = ca.Function(
             "sigma", [xn], [ca.fmax(0, ca.bilin(ca.DM(self._P), e, e) - self._eps2)]
         )
-        shift = self._shift_function()
+        helpers = [self._shift_function(), self._check_function(), self._readout_function()]
         if cfg.jit and cfg.method != "opti_ipopt":
-            lib = generated_solver_library([shift], shift.name(), cfg.cache_dir)
+            lib = generated_solver_library(helpers, f"nmpc_helpers_n{n}", cfg.cache_dir)
             if lib is not None:
-                shift = ca.external(shift.name(), str(lib))
+                helpers = [ca.external(f.name(), str(lib)) for f in helpers]
+        shift, check, readout = helpers
         lay = self.layout
-        # The shift reads the last solution (copied in) and writes the primary's guess.
+        # Around the solver, compiled: on (7,) arrays with cold caches, numpy cost 4-10 us a
+        # call, about 30 us a solve in all (measured).
+        self._check_x, self._check_out = np.zeros(NX), np.zeros(2)
+        self._check_buf, self._check_trigger = check.buffer()
+        self._check_buf.set_arg(0, memoryview(self._check_x))
+        self._check_buf.set_res(0, memoryview(self._check_out))
+        self._read_w = np.zeros(lay.nw)
+        self._read_xs, self._read_us = np.zeros(NX * (n + 1)), np.zeros(NU * n)
+        self._read_u, self._read_out = np.zeros(NU), np.zeros(2)
+        self._read_buf, self._read_trigger = readout.buffer()
+        self._read_buf.set_arg(0, memoryview(self._read_w))
+        self._read_buf.set_arg(1, memoryview(self._check_x))
+        for i, arr in enumerate((self._read_xs, self._read_us, self._read_u, self._read_out)):
+            self._read_buf.set_res(i, memoryview(arr))
+        # The shift writes the primary's guess. It reads the last solution where it lies, a
+        # binding per backend that can be the warm start's source (the copies cost 5 us a
+        # solve with cold caches); a shift of more stages shifts the guess again, copied in.
+        sources = (self.backend, self.backup, self.rescue)
+        self._shift_from = {
+            src: _bound(shift, src.res, self.backend.args) for src in sources if src is not None
+        }
         self._shift_in = {
             "x": np.zeros(lay.nw),
             "lam_x": np.zeros(lay.nw),
@@ -928,14 +921,6 @@ class RobustNMPC:
             if lay.carry:
                 w[-1] = w[lay.slack_index]
 
-    def _unpack(self, w: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(xs (N+1, 7) starting at the measured ``x0``, us (N, 4)) from w (new arrays)."""
-        n = self.layout.n
-        xs = np.empty((n + 1, NX))
-        xs[0] = x0
-        xs[1:] = w[self._xi].reshape(n, NX)
-        return xs, w[self._ui].reshape(n, NU)
-
     def _shift_maps(self) -> tuple[np.ndarray, np.ndarray]:
         """Index maps of a one-stage shift: ``new_w = w[map_w]``, ``new_lam_g = lam_g[map_g]``.
 
@@ -990,13 +975,62 @@ class RobustNMPC:
             [SHIFTED[key] for key in SHIFTED],
         )
 
+    def _check_function(self) -> ca.Function:
+        """x (7,) -> (1 if every |x_i| <= MAX_STATE else 0 (NaN fails), |x - xr|_P^2)."""
+        x = ca.SX.sym("x", NX)
+        ok = ca.SX(1)
+        for i in range(NX):
+            ok = ca.logic_and(ok, ca.fabs(x[i]) <= MAX_STATE)
+        e = x - self.x_ref
+        return ca.Function(f"nmpc_check_n{self.layout.n}", [x], [ca.vertcat(ok, self._quad(e))])
+
+    def _readout_function(self) -> ca.Function:
+        """(w, x_0) -> (xs (7, N+1) from x_0, us (4, N), u_0 saturated to U, (|x_N - xr|_P^2,
+        the largest visibility slack or 0 (px))), the numbers a result needs from w."""
+        lay = self.layout
+        w, x0 = ca.SX.sym("w", lay.nw), ca.SX.sym("x0", NX)
+        xs = ca.horzcat(x0, ca.reshape(w[self._xi.tolist()], NX, lay.n))
+        us = ca.reshape(w[self._ui.tolist()], NU, lay.n)
+        u0 = ca.fmin(ca.fmax(us[:, 0], self._u_min), self.u_max)
+        e = w[self._xn.start : self._xn.stop] - self.x_ref
+        vis = lay.vis_slack_index
+        slack = ca.fmax(ca.mmax(w[vis.start : vis.stop]), 0) if lay.n_vis_slack else ca.SX(0)
+        return ca.Function(
+            f"nmpc_readout_n{lay.n}", [w, x0], [xs, us, u0, ca.vertcat(self._quad(e), slack)]
+        )
+
+    def _quad(self, e: ca.SX) -> ca.SX:
+        """|e|_P^2, symbolic."""
+        return ca.bilin(ca.DM(self._P), e, e)
+
+    def _check(self, x: np.ndarray) -> tuple[bool, float]:
+        """(``x`` is a finite (7,) state within MAX_STATE, |x - xr|_P^2); leaves x in the
+        readout's x_0."""
+        if x.size != NX:
+            return False, math.nan
+        self._check_x[:] = x
+        self._check_trigger()
+        ok, value = self._check_out.tolist()
+        return ok == 1.0, value
+
+    def _readout(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
+        """(xs (N+1, 7) from the x_0 last checked, us (N, 4), u_0 saturated to U, |x_N -
+        xr|_P^2, largest visibility slack (px, >= 0)) from w (new arrays)."""
+        self._read_w[:] = w
+        self._read_trigger()
+        value, slack = self._read_out.tolist()
+        # CasADi stores matrices column-major: column k is x_k (u_k).
+        xs = self._read_xs.reshape(-1, NX).copy()
+        return xs, self._read_us.reshape(-1, NU).copy(), self._read_u.copy(), value, slack
+
     def _shift_warm_start(self, steps: int) -> None:
         """Shift the previous solution and multipliers ``steps`` stages earlier."""
-        a, r = self.backend.args, self._warm_src.res
         # The outputs are the primary's guess buffers (x0, lam_x0, lam_g0) themselves.
-        for k in range(steps):
+        self._shift_from[self._warm_src][1]()
+        a = self.backend.args
+        for _ in range(steps - 1):
             for key, arr in self._shift_in.items():
-                arr[:] = a[SHIFTED[key]] if k else r[key]
+                arr[:] = a[SHIFTED[key]]
             self._shift_trigger()
 
     def _cold_start(self, x: np.ndarray) -> None:
@@ -1061,9 +1095,10 @@ class RobustNMPC:
         steps = self._steps_since(t_next_s, self._t_warm)
         if self.config.solver.rti or not self._have_warm or not 1 <= steps <= self.layout.n:
             return False
-        if not self._is_state(x):
+        is_state, value = self._check(x)
+        if not is_state:
             return False
-        if self.config.dual_mode and self._terminal_value(x) <= self._eps2:
+        if self.config.dual_mode and value <= self._eps2:
             return False  # the next step is the local law's: nothing to solve
         src = self._warm_src
         saved = {key: src.res[key].copy() for key in SHIFTED}
@@ -1115,17 +1150,12 @@ class RobustNMPC:
             return 1
         return round((t_s - then_s) / self.config.delta_s)
 
-    @staticmethod
-    def _is_state(x: np.ndarray) -> bool:
-        """``x`` is a finite (7,) state within MAX_STATE."""
-        # One reduction: NaN fails the comparison, inf exceeds the bound.
-        return x.size == NX and bool(np.abs(x).max() <= MAX_STATE)
-
     def _solve(self, x: np.ndarray, t_s: float | None, t0: float) -> SolveResult:
-        if not self._is_state(x):
+        is_state, value = self._check(x)
+        if not is_state:
             status = SolveStatus.INVALID_INPUT
             return self._fallback_result(x, t_s, t0, status, "state not finite or not (7,)")
-        inside = self._terminal_value(x) <= self._eps2
+        inside = value <= self._eps2
         if inside and self.config.dual_mode:
             xs, us = self._rollout_feedback(x)
             self._have_warm = False
@@ -1202,15 +1232,11 @@ class RobustNMPC:
             w, cost = backend.res["x"], math.nan
         if usable:
             self._t_prev = self._t_warm = t_s
-            xs, us = self._unpack(w, x)
-            # np.minimum/maximum: np.clip costs several microseconds on a (4,) array.
-            u = np.minimum(np.maximum(us[0], -self.u_max), self.u_max)
+            xs, us, u, terminal_value, slack_px = self._readout(w)
             # An unconverged iterate is no basis for the next warm start.
             self._have_warm = ok or self.config.solver.rti
             self._plan_u = us
             status = SolveStatus.SOLVED if ok else SolveStatus.NOT_CONVERGED
-            slack = w[self.layout.vis_slack_index]
-            slack_px = float(slack.max()) if slack.size else 0.0
             return SolveResult(
                 u=u,
                 x_pred=xs,
@@ -1219,13 +1245,13 @@ class RobustNMPC:
                 iterations=iters,
                 solve_time_s=time.perf_counter() - t0,
                 in_terminal_set=inside,
-                hard_terminal_ok=self._terminal_value(xs[-1]) <= self._eps2 + 1e-9,
+                hard_terminal_ok=terminal_value <= self._eps2 + 1e-9,
                 used_fallback=False,
                 cost=cost,
                 message=status_text,
                 t_s=t_s,
                 solver=backend.label,
-                visibility_slack_px=max(slack_px, 0.0),
+                visibility_slack_px=slack_px,
             )
         infeasible = "infeasible" in status_text.lower()
         status = SolveStatus.INFEASIBLE if infeasible else SolveStatus.FAILED

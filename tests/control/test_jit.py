@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 
 import numpy as np
+import pytest
 
 from companion.control import jit
 from companion.control import nmpc as nmpc_mod
@@ -76,3 +77,35 @@ def test_dual_floor_leaves_unknown_source_alone(caplog) -> None:
             "int main(void) { return 0; }\n"
         )
     assert any("line search" in r.message for r in caplog.records)
+
+
+def test_generated_solver_reports_a_nan_iterate_as_failed(paper_config, design, tmp_path) -> None:
+    """CasADi's norms skip NaN (fmax): without the report's check a NaN guess came back
+    as converged, NaN inputs and all."""
+    nmpc = RobustNMPC(with_solver(paper_config, cache_dir=str(tmp_path)), design)
+    backend = nmpc.backend
+    assert isinstance(backend, nmpc_mod._GeneratedBackend)
+    backend.args["p"][:] = S0
+    backend.args["x0"][:] = 0.0
+    backend.args["x0"][3] = np.nan
+    ok, message, _ = backend.run()
+    assert not ok and "nan" in message
+    nmpc.reset()
+    res = nmpc.solve(S0)
+    assert res.status == "solved" and res.iterations > 0 and np.all(np.isfinite(res.u))
+
+
+def test_generated_solver_without_its_report_line_runs_sqpmethod(
+    paper_config, design, tmp_path, monkeypatch, caplog
+) -> None:
+    """Another CasADi's generator (the lam_p line not found): CasADi's sqpmethod with
+    compiled functions, warned, never a solver whose success cannot be read."""
+    monkeypatch.setattr(nmpc_mod, "_LAM_P_COPY", "no such line")
+    with pytest.raises(RuntimeError, match="lam_p"):
+        nmpc_mod._report_convergence("int main(void) { return 0; }\n")
+    with caplog.at_level(logging.WARNING):
+        nmpc = RobustNMPC(with_solver(paper_config, cache_dir=str(tmp_path)), design)
+    assert isinstance(nmpc.backend, nmpc_mod._NlpsolBackend) and nmpc.compiled
+    assert any("sqpmethod instead" in r.message for r in caplog.records)
+    ref = RobustNMPC(paper_config, design)
+    np.testing.assert_allclose(nmpc.solve(S0).u, ref.solve(S0).u, atol=1e-8)

@@ -11,7 +11,13 @@ from companion.control import closed_loop as cl
 from companion.control import design as design_mod
 from companion.control.closed_loop import PAPER_S0 as S0
 from companion.control.model import NU, X_REF
-from companion.control.nmpc import INTERIOR_LAM, RobustNMPC, SolveStatus, with_solver
+from companion.control.nmpc import (
+    INTERIOR_LAM,
+    MAX_STATE,
+    RobustNMPC,
+    SolveStatus,
+    with_solver,
+)
 
 STEPS = 70  # 7 s: the paper's start converges in about 5 s
 U_TOL = 1e-9
@@ -119,11 +125,40 @@ def test_failure_after_a_plan_applies_the_plans_next_input(paper_config, design)
     assert res.fallback == "feedback"
 
 
-@pytest.mark.parametrize("bad", [np.full(7, np.nan), np.zeros(6), np.array([1e300] * 7)])
+def _one_bad(value: float) -> np.ndarray:
+    x = S0.copy()
+    x[5] = value
+    return x
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        np.full(7, np.nan),
+        np.zeros(6),
+        np.array([1e300] * 7),
+        _one_bad(np.nan),
+        _one_bad(-np.inf),
+        _one_bad(MAX_STATE * 1.001),
+    ],
+)
 def test_bad_input_never_raises(paper_nmpc, bad) -> None:
     res = paper_nmpc.solve(bad)
-    assert res.used_fallback
+    assert res.used_fallback and res.status == SolveStatus.INVALID_INPUT
     assert res.u.shape == (NU,) and np.all(np.isfinite(res.u))
+
+
+def test_results_keep_their_arrays_when_the_next_solve_runs(paper_nmpc) -> None:
+    paper_nmpc.reset()
+    first = paper_nmpc.solve(S0, t_s=0.0)
+    kept = [first.u.copy(), first.x_pred.copy(), first.u_pred.copy()]
+    u_max = paper_nmpc.u_max
+    np.testing.assert_allclose(first.u, np.clip(first.u_pred[0], -u_max, u_max))
+    second = paper_nmpc.solve(first.x_pred[1] + 0.02, t_s=0.1)
+    assert second.status == SolveStatus.SOLVED
+    assert not np.allclose(second.x_pred[0], first.x_pred[0])
+    for now, then in zip((first.u, first.x_pred, first.u_pred), kept, strict=True):
+        np.testing.assert_array_equal(now, then)
 
 
 def test_dual_mode_inside_omega_applies_the_local_law(paper_nmpc, design, paper_config) -> None:
@@ -151,7 +186,7 @@ def test_warm_start_is_the_shifted_previous_solution(paper_config, design, tail)
     first = paper_nmpc.solve(S0, t_s=0.0)
     paper_nmpc._shift_warm_start(1)
     a = paper_nmpc.backend.args
-    xs, us = paper_nmpc._unpack(a["x0"], a["p"])
+    xs, us = paper_nmpc._readout(a["x0"])[:2]  # x_0: the state it last checked, S0
     # x_0 is the parameter (the next measurement sets it); x_1.. are the shifted plan.
     np.testing.assert_allclose(xs[1:-1], first.x_pred[2:])
     np.testing.assert_allclose(us[:-2], first.u_pred[1:-1])
