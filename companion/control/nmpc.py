@@ -794,9 +794,7 @@ class RobustNMPC:
         # cold start (numpy) and the compiled shift.
         xn = ca.SX.sym("x_n", NX)
         e = xn - self.x_ref
-        self._sigma = ca.Function(
-            "sigma", [xn], [ca.fmax(0, ca.bilin(ca.DM(self._P), e, e) - self._eps2)]
-        )
+        self._sigma = ca.Function("sigma", [xn], [ca.fmax(0, self._quad(e) - self._eps2)])
         helpers = [self._shift_function(), self._check_function(), self._readout_function()]
         if cfg.jit and cfg.method != "opti_ipopt":
             lib = generated_solver_library(helpers, f"nmpc_helpers_n{n}", cfg.cache_dir)
