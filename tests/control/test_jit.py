@@ -99,7 +99,10 @@ def test_generated_solver_without_its_report_line_runs_sqpmethod(
     paper_config, design, tmp_path, monkeypatch, caplog
 ) -> None:
     """Another CasADi's generator (the lam_p line not found): CasADi's sqpmethod with
-    compiled functions, warned, never a solver whose success cannot be read."""
+    compiled functions, warned, never a solver whose success cannot be read. Along a closed
+    loop it answers as the generated solver does, whose report counts the same iterations."""
+    ref = RobustNMPC(paper_config, design)
+    assert isinstance(ref.backend, nmpc_mod._GeneratedBackend)
     monkeypatch.setattr(nmpc_mod, "_LAM_P_COPY", "no such line")
     with pytest.raises(RuntimeError, match="lam_p"):
         nmpc_mod._report_convergence("int main(void) { return 0; }\n")
@@ -107,5 +110,11 @@ def test_generated_solver_without_its_report_line_runs_sqpmethod(
         nmpc = RobustNMPC(with_solver(paper_config, cache_dir=str(tmp_path)), design)
     assert isinstance(nmpc.backend, nmpc_mod._NlpsolBackend) and nmpc.compiled
     assert any("sqpmethod instead" in r.message for r in caplog.records)
-    ref = RobustNMPC(paper_config, design)
-    np.testing.assert_allclose(nmpc.solve(S0).u, ref.solve(S0).u, atol=1e-8)
+    x, iters = S0, []
+    for k in range(15):
+        a, b = nmpc.solve(x, t_s=0.1 * k), ref.solve(x, t_s=0.1 * k)
+        assert a.status == b.status == "solved"
+        np.testing.assert_allclose(a.u, b.u, atol=1e-8)
+        iters.append((a.iterations, b.iterations))
+        x = b.x_pred[1]
+    assert all(i == j for i, j in iters) and sum(i for i, _ in iters) > 15
