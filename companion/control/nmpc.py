@@ -546,13 +546,13 @@ class _NlpsolBackend:
 _LAM_P_COPY = f"if (d_nlp.lam_p) casadi_copy(d_nlp.lam_p, {NX}, d_nlp.lam_p);"
 _SQP_REPORT = """if (d_nlp.lam_p) {
     casadi_int i_nan;
-    casadi_real nan = 0;
+    casadi_real nonfinite = 0;
     for (i_nan = 0; i_nan < p_nlp.nx + p_nlp.ng; ++i_nan) {
-      nan += (d_nlp.z[i_nan] - d_nlp.z[i_nan]) + (d_nlp.lam[i_nan] - d_nlp.lam[i_nan]);
+      nonfinite += (d_nlp.z[i_nan] - d_nlp.z[i_nan]) + (d_nlp.lam[i_nan] - d_nlp.lam[i_nan]);
     }
     d_nlp.lam_p[0] = iter_count;
-    d_nlp.lam_p[1] = pr_inf + nan;
-    d_nlp.lam_p[2] = du_inf + nan;
+    d_nlp.lam_p[1] = pr_inf + nonfinite;
+    d_nlp.lam_p[2] = du_inf + nonfinite;
   }"""
 
 
@@ -804,25 +804,28 @@ class RobustNMPC:
         lay = self.layout
         # Around the solver, compiled: on (7,) arrays with cold caches, numpy cost 4-10 us a
         # call, about 30 us a solve in all (measured).
-        self._check_x, self._check_out = np.zeros(NX), np.zeros(2)
-        self._check_buf, self._check_trigger = check.buffer()
-        self._check_buf.set_arg(0, memoryview(self._check_x))
-        self._check_buf.set_res(0, memoryview(self._check_out))
-        self._read_w = np.zeros(lay.nw)
-        self._read_xs, self._read_us = np.zeros(NX * (n + 1)), np.zeros(NU * n)
-        self._read_u, self._read_out = np.zeros(NU), np.zeros(2)
-        self._read_buf, self._read_trigger = readout.buffer()
-        self._read_buf.set_arg(0, memoryview(self._read_w))
-        self._read_buf.set_arg(1, memoryview(self._check_x))
-        for i, arr in enumerate((self._read_xs, self._read_us, self._read_u, self._read_out)):
-            self._read_buf.set_res(i, memoryview(arr))
+        # The readout's x_0 is the check's x: the state a solve checked first.
+        self._check_in = {"x": np.zeros(NX)}
+        self._check_out = {"checked": np.zeros(2)}
+        self._read_in = {"w": np.zeros(lay.nw), "x0": self._check_in["x"]}
+        self._read_out = {
+            "xs": np.zeros(NX * (n + 1)),
+            "us": np.zeros(NU * n),
+            "u0": np.zeros(NU),
+            "values": np.zeros(2),
+        }
+        self._check_buf, self._check_trigger = _bound(check, self._check_in, self._check_out)
+        self._read_buf, self._read_trigger = _bound(readout, self._read_in, self._read_out)
         # The shift writes the primary's guess. It reads the last solution where it lies, a
         # binding per backend that can be the warm start's source (the copies cost 5 us a
         # solve with cold caches); a shift of more stages shifts the guess again, copied in.
         sources = (self.backend, self.backup, self.rescue)
-        self._shift_from = {
-            src: _bound(shift, src.res, self.backend.args) for src in sources if src is not None
-        }
+        self._shift_bufs = []  # each binding's buffer, which its trigger needs alive
+        self._shift_from = {}
+        for src in sources:
+            if src is not None:
+                buf, self._shift_from[src] = _bound(shift, src.res, self.backend.args)
+                self._shift_bufs.append(buf)
         self._shift_in = {
             "x": np.zeros(lay.nw),
             "lam_x": np.zeros(lay.nw),
@@ -980,7 +983,9 @@ class RobustNMPC:
         for i in range(NX):
             ok = ca.logic_and(ok, ca.fabs(x[i]) <= MAX_STATE)
         e = x - self.x_ref
-        return ca.Function(f"nmpc_check_n{self.layout.n}", [x], [ca.vertcat(ok, self._quad(e))])
+        return ca.Function(
+            f"nmpc_check_n{self.layout.n}", [x], [ca.vertcat(ok, self._quad(e))], ["x"], ["checked"]
+        )
 
     def _readout_function(self) -> ca.Function:
         """(w, x_0) -> (xs (7, N+1) from x_0, us (4, N), u_0 saturated to U, (|x_N - xr|_P^2,
@@ -994,7 +999,11 @@ class RobustNMPC:
         vis = lay.vis_slack_index
         slack = ca.fmax(ca.mmax(w[vis.start : vis.stop]), 0) if lay.n_vis_slack else ca.SX(0)
         return ca.Function(
-            f"nmpc_readout_n{lay.n}", [w, x0], [xs, us, u0, ca.vertcat(self._quad(e), slack)]
+            f"nmpc_readout_n{lay.n}",
+            [w, x0],
+            [xs, us, u0, ca.vertcat(self._quad(e), slack)],
+            ["w", "x0"],
+            ["xs", "us", "u0", "values"],
         )
 
     def _quad(self, e: ca.SX) -> ca.SX:
@@ -1006,25 +1015,26 @@ class RobustNMPC:
         readout's x_0."""
         if x.size != NX:
             return False, math.nan
-        self._check_x[:] = x
+        self._check_in["x"][:] = x
         self._check_trigger()
-        ok, value = self._check_out.tolist()
+        ok, value = self._check_out["checked"].tolist()
         return ok == 1.0, value
 
     def _readout(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
         """(xs (N+1, 7) from the x_0 last checked, us (N, 4), u_0 saturated to U, |x_N -
         xr|_P^2, largest visibility slack (px, >= 0)) from w (new arrays)."""
-        self._read_w[:] = w
+        out = self._read_out
+        self._read_in["w"][:] = w
         self._read_trigger()
-        value, slack = self._read_out.tolist()
+        value, slack = out["values"].tolist()
         # CasADi stores matrices column-major: column k is x_k (u_k).
-        xs = self._read_xs.reshape(-1, NX).copy()
-        return xs, self._read_us.reshape(-1, NU).copy(), self._read_u.copy(), value, slack
+        xs, us = out["xs"].reshape(-1, NX).copy(), out["us"].reshape(-1, NU).copy()
+        return xs, us, out["u0"].copy(), value, slack
 
     def _shift_warm_start(self, steps: int) -> None:
         """Shift the previous solution and multipliers ``steps`` stages earlier."""
         # The outputs are the primary's guess buffers (x0, lam_x0, lam_g0) themselves.
-        self._shift_from[self._warm_src][1]()
+        self._shift_from[self._warm_src]()
         a = self.backend.args
         for _ in range(steps - 1):
             for key, arr in self._shift_in.items():
