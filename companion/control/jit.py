@@ -1,8 +1,9 @@
 """Compile an NLP solver to C with gcc once, cache the shared object, reuse it.
 
 Two depths: :func:`compiled_solver_library` compiles the solver's *functions* (model,
-derivatives; the algorithm stays CasADi's C++), :func:`generated_solver_library` the *whole
-solver* (the SQP loop and its QP solver as generated C, plus any extra functions). CasADi's
+derivatives; the algorithm stays CasADi's C++), CasADi's own or the same functions built per
+stage (:mod:`companion.control.staged`); :func:`generated_solver_library` the *whole solver*
+(the SQP loop and its QP solver as generated C, plus any extra functions). CasADi's
 ``jit`` option recompiles at every start; here the generated C code is hashed and the ``.so``
 stored as ``<cache_dir>/<name>_<hash>.so``, so the daemon and the tests compile each problem
 once per machine. No compiler, or a failing one, returns None and the caller uses the
@@ -38,9 +39,23 @@ def compiler() -> str | None:
     return None
 
 
-def compiled_solver_library(solver: ca.Function, name: str, cache_dir: str | Path) -> Path | None:
-    """Path of a shared library with ``solver``'s dependencies compiled, or None (warned)."""
-    return _compiled(name, cache_dir, lambda path: solver.generate_dependencies(path))
+def compiled_solver_library(
+    solver: ca.Function,
+    name: str,
+    cache_dir: str | Path,
+    oracle: Sequence[ca.Function] | None = None,
+) -> Path | None:
+    """Path of a shared library with ``solver``'s dependencies compiled, or None (warned):
+    CasADi's own, or ``oracle`` (the same functions, by name) when given."""
+
+    def write(path: str) -> list[str]:
+        if oracle is None:
+            solver.generate_dependencies(path)
+        else:
+            _generate(oracle, path)
+        return [path]
+
+    return _compiled(name, cache_dir, write)
 
 
 def generated_solver_library(
@@ -48,25 +63,42 @@ def generated_solver_library(
     name: str,
     cache_dir: str | Path,
     edit: Callable[[str], str] | None = None,
+    oracle: Sequence[ca.Function] = (),
 ) -> Path | None:
     """Path of a shared library with every function of ``functions`` generated whole (an
     nlpsol with its algorithm), loadable with ``ca.external(f.name(), path)``, or None
-    (warned). ``edit`` may rewrite the generated source before it is compiled."""
+    (warned). ``edit`` may rewrite the generated source before it is compiled. ``oracle``:
+    the functions an nlpsol loaded from a library calls (generated as externals), compiled
+    into the same library and bound to it (-Bsymbolic: another library's functions of the
+    same names are never called instead)."""
 
-    def write(path: str) -> None:
-        gen = ca.CodeGenerator(path, {"with_header": False})
-        for f in functions:
-            gen.add(f)
-        gen.generate()
+    def write(path: str) -> list[str]:
+        _generate(functions, path)
         if edit is not None:
             source = Path(path).read_text()
             Path(path).write_text(edit(source))
+        if not oracle:
+            return [path]
+        extra = f"{path[:-2]}_oracle.c"
+        _generate(oracle, extra)
+        return [path, extra]
 
-    return _compiled(name, cache_dir, write, (f"-DCASADI_MAX_NUM_THREADS={INSTANCES}",))
+    flags = [f"-DCASADI_MAX_NUM_THREADS={INSTANCES}"] + (["-Wl,-Bsymbolic"] if oracle else [])
+    return _compiled(name, cache_dir, write, flags)
+
+
+def _generate(functions: Sequence[ca.Function], path: str) -> None:
+    gen = ca.CodeGenerator(path, {"with_header": False})
+    for f in functions:
+        gen.add(f)
+    gen.generate()
 
 
 def _compiled(
-    name: str, cache_dir: str | Path, write: Callable[[str], object], flags: Sequence[str] = ()
+    name: str,
+    cache_dir: str | Path,
+    write: Callable[[str], list[str]],
+    flags: Sequence[str] = (),
 ) -> Path | None:
     cc = compiler()
     if cc is None:
@@ -80,10 +112,10 @@ def _compiled(
             try:
                 # CasADi's generators write into the working directory.
                 os.chdir(tmp)
-                write(f"{name}.c")
+                sources = write(f"{name}.c")
             finally:
                 os.chdir(cwd)
-            source = Path(tmp, f"{name}.c").read_bytes()
+            source = b"".join(Path(tmp, f).read_bytes() for f in sources)
             cflags = (*CFLAGS, *flags)
             key = hashlib.sha256(source + " ".join(cflags).encode()).hexdigest()[:16]
             target = cache / f"{name}_{key}.so"
@@ -91,7 +123,7 @@ def _compiled(
                 return target
             built = Path(tmp, f"{name}.so")
             proc = subprocess.run(
-                [cc, *cflags, f"{name}.c", "-o", built.name, "-lm"],
+                [cc, *cflags, *sources, "-o", built.name, "-lm"],
                 cwd=tmp,
                 capture_output=True,
                 text=True,

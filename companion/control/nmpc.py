@@ -43,6 +43,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from companion.control import staged
 from companion.control import visibility as vis
 from companion.control.config import ControlConfig, SolverConfig
 from companion.control.design import Design, design_inputs, fingerprint
@@ -256,6 +257,18 @@ class _Problem:
         if carry:
             nu_s = ca.SX.sym("nu_sigma")
             sigma = ca.SX.sym("sigma")
+        # Each stage function's output stands in g as a symbol of its own (staged.StagedNLP),
+        # so that the compiled derivatives are built per stage; hpipm's rows nest one call in
+        # another and stay as they are.
+        calls: list[staged.StageCall] = []
+
+        def stage(fn: ca.Function, *args: Any) -> Any:
+            if stage_local:
+                return fn(*args)
+            out = ca.SX.sym(f"{fn.name()}{len(calls)}", fn.size1_out(0))
+            calls.append(staged.StageCall(fn, args, out))
+            return out
+
         J: Any = 0
         for k in range(n):
             if k > 0:
@@ -267,7 +280,7 @@ class _Problem:
             ubw.append(u_max)
             e = X[k] - x_ref
             J += config.delta_s * (ca.bilin(Q, e, e) + ca.bilin(R, U[k], U[k]))
-            x_next = F(X[k], U[k])
+            x_next = stage(F, X[k], U[k])
             if carry and k == n - 1:
                 w.append(nu_s)
                 lbw.append(np.zeros(1))
@@ -280,18 +293,18 @@ class _Problem:
                 lbg.append(np.zeros(NX))
                 ubg.append(np.zeros(NX))
             if V is not None:
-                leq_zero(V(X[k], U[k]) - E[k], nvis)
+                leq_zero(stage(V, X[k], U[k]) - E[k], nvis)
             if VL is not None:
                 # Also at k = 0 (a constant row there): every stage has the same rows.
-                leq_zero(VL(X[k]) - L[k], nlevel)
+                leq_zero(stage(VL, X[k]) - L[k], nlevel)
             if stage_local and V is not None and k == n - 1:
                 # hpipm: every row involves one stage, so the end of the horizon is written
                 # on F(x_{N-1}, u_{N-1}) (= x_N when feasible).
                 leq_zero(V(x_next, U[k]), nvis)
         if V is not None and not stage_local:
-            leq_zero(V(X[n], U[n - 1]) - E[n], nvis)
+            leq_zero(stage(V, X[n], U[n - 1]) - E[n], nvis)
             if VL is not None:
-                leq_zero(VL(X[n]) - L[n], nlevel)
+                leq_zero(stage(VL, X[n]) - L[n], nlevel)
         e_n = X[n] - x_ref
         if mode == "penalty" and not carry:
             sigma = ca.SX.sym("sigma")
@@ -321,7 +334,11 @@ class _Problem:
         elif mode == "hard":
             leq_zero(ca.bilin(P, e_n, e_n) - eps2, 1)
         J += ca.bilin(P, e_n, e_n)
-        self.nlp = {"x": ca.vertcat(*w), "p": X[0], "f": J, "g": ca.vertcat(*g)}
+        w_all, g_all = ca.vertcat(*w), ca.vertcat(*g)
+        outs = [c.out for c in calls]
+        g_inline = ca.substitute([g_all], outs, [c.function(*c.args) for c in calls])[0]
+        self.nlp = {"x": w_all, "p": X[0], "f": J, "g": g_inline}
+        self.staged = staged.StagedNLP(w_all, X[0], J, g_all, tuple(calls)) if calls else None
         self.lbw = np.concatenate(lbw)
         self.ubw = np.concatenate(ubw)
         self.lbg = np.concatenate(lbg)
@@ -512,6 +529,31 @@ def _bound(
     return buf, trigger
 
 
+# The per-stage oracle (staged.oracle_functions) against CasADi's own, relative, at build.
+STAGED_TOL = 1e-9
+
+
+def _staged_oracle(problem: _Problem, solver: ca.Function) -> list[ca.Function] | None:
+    """``solver``'s oracle functions built from per-stage derivatives (:mod:`staged`), checked
+    against its own; None when the problem has no stage calls (hpipm's rows) and, warned, when
+    they do not decompose or differ (CasADi's own are then compiled)."""
+    if problem.staged is None:
+        return None
+    try:
+        functions = staged.oracle_functions(problem.staged, solver)
+    except (ValueError, RuntimeError) as exc:
+        log.warning("per-stage NLP functions unavailable (%s): compiling CasADi's own", exc)
+        return None
+    deviation = staged.max_deviation(functions, solver)
+    if not deviation <= STAGED_TOL:
+        log.warning(
+            "per-stage NLP functions differ from CasADi's by %.1e: compiling CasADi's own",
+            deviation,
+        )
+        return None
+    return functions
+
+
 class _NlpsolBackend:
     """An nlpsol Function called through ``Function.buffer`` (about 1 us of call overhead)."""
 
@@ -522,7 +564,9 @@ class _NlpsolBackend:
             solver = ca.nlpsol(name, plugin, problem.nlp, opts)
         self.compiled = False
         if cfg.jit:
-            lib = compiled_solver_library(solver, name, cfg.cache_dir)
+            lib = compiled_solver_library(
+                solver, name, cfg.cache_dir, _staged_oracle(problem, solver)
+            )
             if lib is not None:
                 with _quiet_stdout():
                     solver = ca.nlpsol(name, plugin, str(lib), opts)
@@ -609,9 +653,24 @@ class _GeneratedBackend:
 
     def __init__(self, problem: _Problem, cfg: SolverConfig, name: str):
         plugin, opts = _nlpsol_options(cfg, problem.structure)
+        opts = opts | {"calc_lam_p": False}
         with _quiet_stdout():
-            solver = ca.nlpsol(name, plugin, problem.nlp, opts | {"calc_lam_p": False})
-        lib = generated_solver_library([solver], f"{name}_gen", cfg.cache_dir, _edit_generated)
+            solver = ca.nlpsol(name, plugin, problem.nlp, opts)
+        # With the per-stage oracle, the generated SQP calls it from the same library: it is
+        # compiled first on its own (an nlpsol generates from a loaded oracle), then with it.
+        oracle = _staged_oracle(problem, solver)
+        if oracle is not None:
+            loaded = compiled_solver_library(solver, f"{name}_oracle", cfg.cache_dir, oracle)
+            if loaded is None:
+                oracle = None
+            else:
+                # CasADi 3.8 generates a call of nlp_grad it does not need (nor declare) from
+                # a loaded oracle unless told not to build it.
+                with _quiet_stdout():
+                    solver = ca.nlpsol(name, plugin, str(loaded), opts | {"no_nlp_grad": True})
+        lib = generated_solver_library(
+            [solver], f"{name}_gen", cfg.cache_dir, _edit_generated, oracle or ()
+        )
         if lib is None:
             raise RuntimeError("the generated solver could not be compiled")
         self.solver = ca.external(name, str(lib))
