@@ -634,9 +634,82 @@ def _floor_dual_blocking(source: str) -> str:
     return source.replace(_QRQP_EDU, f"{_QRQP_EDU}\n  {_QRQP_EDU_FLOOR}")
 
 
+# qrqp's KKT columns as CasADi 3.8 generates their copy into the factorized matrix, its
+# factorization, the start of its QP (reset) and the QR's column loop.
+_QRQP_KKT_COPY = """    for (k=kkt_colind[i]; k<kkt_colind[i+1]; ++k) {
+      d->nz_kkt[k] = d->w[kkt_row[k]];
+      d->w[kkt_row[k]] = 0;
+    }"""
+_QRQP_KKT_MARKED = """    d->iw[i] = 0;
+    for (k=kkt_colind[i]; k<kkt_colind[i+1]; ++k) {
+      if (d->nz_kkt[k] != d->w[kkt_row[k]]) d->iw[i] = 1;
+      d->nz_kkt[k] = d->w[kkt_row[k]];
+      d->w[kkt_row[k]] = 0;
+    }"""
+_QRQP_FACTORIZE = """  casadi_qrqp_kkt(d);
+  casadi_qr(p->sp_kkt, d->nz_kkt, d->w, p->sp_v, d->nz_v, p->sp_r,
+            d->nz_r, d->beta, p->prinv, p->pc);"""
+_QRQP_REFACTORIZE = """  casadi_qrqp_kkt(d);
+  {
+    casadi_int c0;
+    for (c0=0; c0<p->qp->nz && !d->iw[p->pc[c0]]; ++c0) {}
+    casadi_qr_from(p->sp_kkt, d->nz_kkt, d->w, p->sp_v, d->nz_v, p->sp_r,
+                   d->nz_r, d->beta, p->prinv, p->pc, c0);
+  }"""
+_QRQP_RESET_END = """  d->index = -2;
+  d->sign = 0;
+  d->r_index = -2;"""
+_QRQP_RESET_POISON = """  for (i=0; i<p->sp_kkt[2+p->qp->nz]; ++i) d->nz_kkt[i] = NAN;
+"""
+_QR_HEAD = "void casadi_qr(const casadi_int* sp_a,"
+_QR_PARAMS = "const casadi_int* prinv, const casadi_int* pc) {"
+_QR_LOOP = "   for (c=0; c<ncol; ++c) {"
+
+
+def _refactorize_from_change(source: str) -> str:
+    """``source`` with qrqp refactorizing its KKT matrix only from the first column (in the
+    QR's order) whose entries changed since the matrix its factors hold; unchanged (and
+    logged) when an anchor is not there exactly once.
+
+    qrqp refactorizes the whole KKT matrix at every iteration, though an active-set change
+    changes one column, and a step without one none. A Householder QR's first columns depend
+    on the matrix's first columns alone, so those factors stand; the numbers are the same
+    (the columns from the first change on are computed as before). The matrix the factors
+    hold is qrqp's own copy (``nz_kkt``, compared entry by entry as it is rebuilt); it is set
+    to NaN when a QP starts, since the SQP's function evaluations share that memory between
+    QPs, so the first factorization of every QP is whole."""
+    start = source.find(_QR_HEAD)
+    end = source.find("\n }\n", start) + len("\n }\n")
+    qr = source[start:end] if start >= 0 else ""
+    anchors = {
+        _QRQP_KKT_COPY: source,
+        _QRQP_FACTORIZE: source,
+        _QRQP_RESET_END: source,
+        _QR_HEAD: source,
+        _QR_PARAMS: qr,
+        _QR_LOOP: qr,
+    }
+    if any(text.count(anchor) != 1 for anchor, text in anchors.items()):
+        log.warning("qrqp's factorization not found in the generated code: left as generated")
+        return source
+    # The QR from column c0 on: the generated casadi_qr, renamed, skipping R's first columns.
+    qr_from = (
+        qr.replace(_QR_HEAD, "static void casadi_qr_from(const casadi_int* sp_a,")
+        .replace(_QR_PARAMS, _QR_PARAMS.replace(") {", ", casadi_int c0) {"))
+        .replace(_QR_LOOP, "   nz_r += r_colind[c0];\n   for (c=c0; c<ncol; ++c) {")
+    )
+    return (
+        source.replace(qr, qr + qr_from)
+        .replace(_QRQP_KKT_COPY, _QRQP_KKT_MARKED)
+        .replace(_QRQP_FACTORIZE, _QRQP_REFACTORIZE)
+        .replace(_QRQP_RESET_END, _QRQP_RESET_POISON + _QRQP_RESET_END)
+    )
+
+
 def _edit_generated(source: str) -> str:
-    """The generated solver's source with both edits (its report, qrqp's dual blocking)."""
-    return _floor_dual_blocking(_report_convergence(source))
+    """The generated solver's source with its edits (its report, qrqp's dual blocking and
+    partial refactorization)."""
+    return _refactorize_from_change(_floor_dual_blocking(_report_convergence(source)))
 
 
 class _GeneratedBackend:

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 
 import numpy as np
 import pytest
 
+from companion.control import design as design_mod
 from companion.control import jit
 from companion.control import nmpc as nmpc_mod
 from companion.control.closed_loop import PAPER_S0 as S0
@@ -78,6 +80,47 @@ def test_dual_floor_leaves_unknown_source_alone(caplog) -> None:
             "int main(void) { return 0; }\n"
         )
     assert any("line search" in r.message for r in caplog.records)
+
+
+def test_generated_qrqp_refactorizes_from_the_first_changed_column(
+    paper_config, design, tmp_path, monkeypatch, caplog
+) -> None:
+    """Every anchor of the partial refactorization is in what this CasADi generates, and the
+    solver built with it answers bit for bit as the one refactorizing whole, along a closed
+    loop through active-set changes (N = 10: its QPs change bounds one at a time)."""
+    seen: list[str] = []
+    edit = nmpc_mod._refactorize_from_change
+
+    def spy(source: str) -> str:
+        out = edit(source)
+        seen.append(out)
+        return out
+
+    cfg = with_solver(
+        dataclasses.replace(paper_config, horizon_s=1.0), cache_dir=str(tmp_path / "partial")
+    )
+    design10 = design_mod.design(cfg, 1.0)
+    monkeypatch.setattr(nmpc_mod, "_refactorize_from_change", spy)
+    with caplog.at_level(logging.WARNING, logger="companion.control.nmpc"):
+        partial = RobustNMPC(cfg, design10)
+    assert len(seen) == 1 and not caplog.records
+    assert seen[0].count("casadi_qr_from(") == 2 and "= NAN;" in seen[0]
+    monkeypatch.setattr(nmpc_mod, "_refactorize_from_change", lambda source: source)
+    whole = RobustNMPC(with_solver(cfg, cache_dir=str(tmp_path / "whole")), design10)
+    x = S0
+    for k in range(25):
+        a, b = partial.solve(x, t_s=0.1 * k), whole.solve(x, t_s=0.1 * k)
+        assert a.status == b.status == "solved" and a.iterations == b.iterations
+        np.testing.assert_array_equal(a.u, b.u)
+        x = b.x_pred[1]
+
+
+def test_partial_refactorization_leaves_unknown_source_alone(caplog) -> None:
+    with caplog.at_level(logging.WARNING, logger="companion.control.nmpc"):
+        assert nmpc_mod._refactorize_from_change("int main(void) { return 0; }\n") == (
+            "int main(void) { return 0; }\n"
+        )
+    assert any("factorization" in r.message for r in caplog.records)
 
 
 def test_generated_solver_reports_a_nan_iterate_as_failed(paper_config, design, tmp_path) -> None:
