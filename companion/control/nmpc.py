@@ -720,8 +720,10 @@ class _GeneratedBackend:
     (:func:`_report_convergence`) writes its iteration count and the primal and dual
     infeasibility it tested last into its ``lam_p`` output, and success is judged there as
     CasADi's sqpmethod judges it (both <= tol); another keeps qrqp's line search from cycling
-    at round-off (:func:`_floor_dual_blocking`). Raises RuntimeError when this machine cannot
-    compile it (the caller then uses :class:`_NlpsolBackend`).
+    at round-off (:func:`_floor_dual_blocking`), a third has qrqp refactorize its KKT matrix
+    from the first changed column only (:func:`_refactorize_from_change`). Its NLP functions
+    are built per stage (:mod:`staged`) when the problem allows. Raises RuntimeError when
+    this machine cannot compile it (the caller then uses :class:`_NlpsolBackend`).
     """
 
     def __init__(self, problem: _Problem, cfg: SolverConfig, name: str):
