@@ -83,7 +83,7 @@ def oracle_functions(nlp: StagedNLP, reference: ca.Function) -> list[ca.Function
 def max_deviation(functions: Sequence[ca.Function], reference: ca.Function, seed: int = 0) -> float:
     """Largest relative difference between ``functions`` and ``reference``'s own at random
     points (multipliers of the size the terminal penalty gives them); inf on a sparsity
-    mismatch."""
+    mismatch or a NaN of one alone."""
     rng = np.random.default_rng(seed)
     worst = 0.0
     for fn in functions:
@@ -99,8 +99,10 @@ def max_deviation(functions: Sequence[ca.Function], reference: ca.Function, seed
                 if a.sparsity() != b.sparsity():
                     return float("inf")
                 x, y = np.array(a.nonzeros()), np.array(b.nonzeros())
-                if x.size:
-                    worst = max(worst, float(np.max(np.abs(x - y) / (1.0 + np.abs(y)))))
+                # NaN where the reference has NaN too is agreement; anywhere else a failure.
+                err = np.where(np.isnan(x) & np.isnan(y), 0.0, np.abs(x - y) / (1 + np.abs(y)))
+                if err.size:
+                    worst = max(worst, float(np.nan_to_num(err, nan=np.inf).max()))
     return worst
 
 

@@ -88,6 +88,19 @@ def test_a_toy_that_decomposes_equals_its_reference() -> None:
     assert staged.max_deviation(functions, reference) < 1e-14
 
 
+def test_a_nan_of_its_own_is_a_deviation() -> None:
+    nlp = _toy(lambda w, c: ca.vertcat(c - w[1:], w[0]), lambda w, p: ca.vertcat(w[0], p))
+    reference = _toy_reference(nlp)
+    oracle = reference.oracle()
+    args = oracle.mx_in()
+    f, g = oracle(*args)
+    nan_row = ca.vertcat(g[:2], g[2] * np.nan)
+    bad = ca.Function("nlp", args, [f, nan_row], oracle.name_in(), oracle.name_out())
+    assert staged.max_deviation([bad], reference) == float("inf")
+    both = ca.Function("nlp", args, [f, g], oracle.name_in(), oracle.name_out())
+    assert staged.max_deviation([both], reference) == 0.0
+
+
 @pytest.mark.parametrize(
     ("g_of", "args_of", "reason"),
     [
