@@ -45,8 +45,6 @@ def test_staged_functions_equal_casadis_own(paper_config, profile, design, metho
     the Hessian of the Lagrangian; IPOPT: its triangle, f, g, their gradient and Jacobian),
     on every kind of row the profiles use: same sparsity, same values to round-off."""
     for label, config in _variants(paper_config, profile).items():
-        if label != "paper, terminal penalty" and method[1] == "qrqp" and method[0] == "ipopt":
-            continue  # IPOPT's set does not depend on the rows: once is enough
         cfg = with_solver(config, method=method[0], qpsol=method[1])
         problem = _problem(cfg, design)
         plugin, opts = nmpc_mod._nlpsol_options(cfg.solver, problem.structure)
@@ -58,8 +56,8 @@ def test_staged_functions_equal_casadis_own(paper_config, profile, design, metho
 
 
 def test_hpipm_rows_keep_their_calls_inline(paper_config, design) -> None:
-    """hpipm's rows nest the model step in the real-image rows: no stage calls, so its
-    compiled functions are CasADi's own, without a warning."""
+    """hpipm's stage-local rows (they nest the model step in the real-image rows) make no
+    stage calls: its compiled functions are CasADi's own, without a warning."""
     problem = _problem(paper_config, design, stage_local=True)
     assert problem.staged is None
     assert _problem(paper_config, design).staged is not None
