@@ -63,7 +63,7 @@ def generated_solver_library(
     name: str,
     cache_dir: str | Path,
     edit: Callable[[str], str] | None = None,
-    oracle: Sequence[ca.Function] = (),
+    oracle: Sequence[ca.Function] | None = None,
 ) -> Path | None:
     """Path of a shared library with every function of ``functions`` generated whole (an
     nlpsol with its algorithm), loadable with ``ca.external(f.name(), path)``, or None

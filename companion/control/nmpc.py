@@ -744,7 +744,7 @@ class _GeneratedBackend:
                 with _quiet_stdout():
                     solver = ca.nlpsol(name, plugin, str(loaded), opts | {"no_nlp_grad": True})
         lib = generated_solver_library(
-            [solver], f"{name}_gen", cfg.cache_dir, _edit_generated, oracle or ()
+            [solver], f"{name}_gen", cfg.cache_dir, _edit_generated, oracle
         )
         if lib is None:
             raise RuntimeError("the generated solver could not be compiled")
