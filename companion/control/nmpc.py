@@ -650,6 +650,7 @@ _QRQP_FACTORIZE = """  casadi_qrqp_kkt(d);
   casadi_qr(p->sp_kkt, d->nz_kkt, d->w, p->sp_v, d->nz_v, p->sp_r,
             d->nz_r, d->beta, p->prinv, p->pc);"""
 _QRQP_REFACTORIZE = """  casadi_qrqp_kkt(d);
+  d->kkt_compare = 0;
   {
     casadi_int c0;
     for (c0=0; c0<p->qp->nz && !d->iw[p->pc[c0]]; ++c0) {}
@@ -660,31 +661,63 @@ _QRQP_RESET_END = """  d->index = -2;
   d->sign = 0;
   d->r_index = -2;"""
 _QRQP_RESET_POISON = """  for (i=0; i<p->sp_kkt[2+p->qp->nz]; ++i) d->nz_kkt[i] = NAN;
+  d->kkt_compare = 0;
 """
+# qrqp's KKT rebuild (its loop head), its active-set change, the transposed factorization of
+# its singular step and the end of its memory struct, as CasADi 3.8 generates them.
+_QRQP_KKT_HEAD = """  casadi_clear(d->w, p->qp->nz);
+  for (i=0; i<p->qp->nz; ++i) {
+    if (i<p->qp->nx) {"""
+_QRQP_KKT_CHANGED_ONLY = """  casadi_clear(d->w, p->qp->nz);
+  for (i=0; i<p->qp->nz; ++i) {
+    d->iw[i] = 0;
+    if (!d->kkt_compare
+        && (kkt_colind[i] == kkt_colind[i+1] || !isnan(d->nz_kkt[kkt_colind[i]]))) continue;
+    if (i<p->qp->nx) {"""
+_QRQP_FLIP = "    d->lam[d->index] = d->sign==0 ? 0 : d->sign > 0 ? p->dmin : -p->dmin;\n"
+_QRQP_FLIP_POISON = """    {
+      casadi_int k;
+      const casadi_int* kkt_colind = p->sp_kkt + 2;
+      for (k=kkt_colind[d->index]; k<kkt_colind[d->index+1]; ++k) d->nz_kkt[k] = NAN;
+    }
+"""
+_QRQP_SINGULAR_QR = """    casadi_qr(p->sp_kkt, d->nz_kkt, d->w, p->sp_v, d->nz_v, p->sp_r, d->nz_r,
+              d->beta, p->prinv, p->pc);
+"""
+_QRQP_DATA_END = "  casadi_int iter;\n};"
 _QR_HEAD = "void casadi_qr(const casadi_int* sp_a,"
 _QR_PARAMS = "const casadi_int* prinv, const casadi_int* pc) {"
 _QR_LOOP = "   for (c=0; c<ncol; ++c) {"
 
 
 def _refactorize_from_change(source: str) -> str:
-    """``source`` with qrqp refactorizing its KKT matrix only from the first column (in the
-    QR's order) whose entries changed since the matrix its factors hold; unchanged (and
+    """``source`` with qrqp rebuilding and refactorizing its KKT matrix only from the first
+    column (in the QR's order) that changed since the matrix its factors hold; unchanged (and
     logged) when an anchor is not there exactly once.
 
-    qrqp refactorizes the whole KKT matrix at every iteration, though an active-set change
-    changes one column, and a step without one none. A Householder QR's first columns depend
-    on the matrix's first columns alone, so those factors stand; the numbers are the same
-    (the columns from the first change on are computed as before). The matrix the factors
-    hold is qrqp's own copy (``nz_kkt``, compared entry by entry as it is rebuilt); it is set
-    to NaN when a QP starts, since the SQP's function evaluations share that memory between
-    QPs, so the first factorization of every QP is whole."""
+    qrqp rebuilds and refactorizes the whole KKT matrix at every iteration, though an
+    active-set change changes one column, and a step without one none. A Householder QR's
+    first columns depend on the matrix's first columns alone, so those factors stand; the
+    numbers are the same (the columns from the first change on are computed as before).
+
+    The matrix the factors hold is qrqp's own copy (``nz_kkt``). Its columns are set to NaN
+    where they go stale: all of them when a QP starts (the SQP's function evaluations share
+    that memory between QPs, and H and A are new), so the first factorization of every QP is
+    whole, and a column when the active-set change flips its constraint (the only change
+    within a QP: H, A and the other columns' status stay). Only NaN columns are rebuilt. The
+    singular step factorizes the transposed matrix in that memory; the rebuild after it
+    compares every column with it instead, as its first columns may still stand."""
     start = source.find(_QR_HEAD)
     end = source.find("\n }\n", start) + len("\n }\n")
     qr = source[start:end] if start >= 0 else ""
     anchors = {
+        _QRQP_KKT_HEAD: source,
         _QRQP_KKT_COPY: source,
         _QRQP_FACTORIZE: source,
         _QRQP_RESET_END: source,
+        _QRQP_FLIP: source,
+        _QRQP_SINGULAR_QR: source,
+        _QRQP_DATA_END: source,
         _QR_HEAD: source,
         _QR_PARAMS: qr,
         _QR_LOOP: qr,
@@ -700,16 +733,66 @@ def _refactorize_from_change(source: str) -> str:
     )
     return (
         source.replace(qr, qr + qr_from)
+        .replace(_QRQP_KKT_HEAD, _QRQP_KKT_CHANGED_ONLY)
         .replace(_QRQP_KKT_COPY, _QRQP_KKT_MARKED)
         .replace(_QRQP_FACTORIZE, _QRQP_REFACTORIZE)
         .replace(_QRQP_RESET_END, _QRQP_RESET_POISON + _QRQP_RESET_END)
+        .replace(_QRQP_FLIP, _QRQP_FLIP + _QRQP_FLIP_POISON)
+        .replace(_QRQP_SINGULAR_QR, _QRQP_SINGULAR_QR + "    d->kkt_compare = 1;\n")
+        .replace(_QRQP_DATA_END, _QRQP_DATA_END.replace("};", "  int kkt_compare;\n};"))
+    )
+
+
+# A Householder reflection's application in the QR and in its products, as CasADi 3.8
+# generates them; and qrqp's sensitivity of the constraints to one variable.
+_QR_REFLECT = """       alpha *= beta[r];
+       for (k1=v_colind[r]; k1<v_colind[r+1]; ++k1) x[v_row[k1]] -= alpha*nz_v[k1];
+"""
+_QR_MV_REFLECT = """    alpha *= beta[c];
+    for (k=colind[c]; k<colind[c+1]; ++k) x[row[k]] -= alpha*v[k];
+"""
+_QRQP_SENS = """    d->sens[i] = d->infeas[i] > 0 ? -1. : 1.;
+    casadi_mv(d->qp->a, p->qp->sp_a, d->sens, d->sens + p->qp->nx, 0);"""
+_QRQP_SENS_COLUMN = """    d->sens[i] = d->infeas[i] > 0 ? -1. : 1.;
+    {
+      casadi_int k;
+      const casadi_int *a_colind = p->qp->sp_a + 2, *a_row = a_colind + p->qp->nx + 1;
+      for (k=a_colind[i]; k<a_colind[i+1]; ++k) {
+        d->sens[p->qp->nx + a_row[k]] += d->qp->a[k] * d->sens[i];
+      }
+    }"""
+
+
+def _skip_zero_work(source: str) -> str:
+    """``source`` without two kinds of arithmetic on zeros; unchanged (and logged) when an
+    anchor is not there exactly once. The values are the same, up to the sign of a zero.
+
+    - A Householder reflection whose coefficient is exactly zero (the vector's entries on
+      its support are zero: unit columns of active bounds, sparse right-hand sides) is not
+      applied; a zero coefficient implies finite entries, so applying it changes nothing.
+    - qrqp's sensitivity of the constraints to one variable multiplies A by a unit vector:
+      it takes that column of A instead of the whole product.
+
+    With the rebuild of changed columns only (:func:`_refactorize_from_change`), 7-10 % off
+    the N = 20 transients (replayed) and 5 % off the N = 4 and N = 20 medians (closed loop,
+    interleaved), with the same inputs bit for bit (measured)."""
+    anchors = (_QR_REFLECT, _QR_MV_REFLECT, _QRQP_SENS)
+    if any(source.count(anchor) != 1 for anchor in anchors):
+        log.warning("qrqp's QR or sensitivity not found in the generated code: left as generated")
+        return source
+    return (
+        source.replace(_QR_REFLECT, f"       if (alpha != 0) {{\n{_QR_REFLECT}       }}\n")
+        .replace(_QR_MV_REFLECT, f"    if (alpha == 0) continue;\n{_QR_MV_REFLECT}")
+        .replace(_QRQP_SENS, _QRQP_SENS_COLUMN)
     )
 
 
 def _edit_generated(source: str) -> str:
-    """The generated solver's source with its edits (its report, qrqp's dual blocking and
-    partial refactorization)."""
-    return _refactorize_from_change(_floor_dual_blocking(_report_convergence(source)))
+    """The generated solver's source with its edits (its report, qrqp's dual blocking, the
+    arithmetic on zeros it skips and its partial refactorization). The zero skip comes first:
+    the partial QR is a copy of the edited whole one."""
+    edited = _skip_zero_work(_floor_dual_blocking(_report_convergence(source)))
+    return _refactorize_from_change(edited)
 
 
 class _GeneratedBackend:
@@ -720,8 +803,9 @@ class _GeneratedBackend:
     (:func:`_report_convergence`) writes its iteration count and the primal and dual
     infeasibility it tested last into its ``lam_p`` output, and success is judged there as
     CasADi's sqpmethod judges it (both <= tol); another keeps qrqp's line search from cycling
-    at round-off (:func:`_floor_dual_blocking`), a third has qrqp refactorize its KKT matrix
-    from the first changed column only (:func:`_refactorize_from_change`). Its NLP functions
+    at round-off (:func:`_floor_dual_blocking`), a third has qrqp rebuild and refactorize its
+    KKT matrix from the first changed column only (:func:`_refactorize_from_change`), a fourth
+    skips arithmetic on zeros (:func:`_skip_zero_work`). Its NLP functions
     are built per stage (:mod:`staged`) when the problem allows. Raises RuntimeError when
     this machine cannot compile it (the caller then uses :class:`_NlpsolBackend`).
     """

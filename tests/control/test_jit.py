@@ -82,12 +82,15 @@ def test_dual_floor_leaves_unknown_source_alone(caplog) -> None:
     assert any("line search" in r.message for r in caplog.records)
 
 
+@pytest.mark.parametrize("horizon_s", [0.4, 1.0], ids=["N4", "N10"])
 def test_generated_qrqp_refactorizes_from_the_first_changed_column(
-    paper_config, design, tmp_path, monkeypatch, caplog
+    horizon_s: float, paper_config, design, tmp_path, monkeypatch, caplog
 ) -> None:
-    """Every anchor of the partial refactorization is in what this CasADi generates, and the
-    solver built with it answers bit for bit as the one refactorizing whole, along a closed
-    loop through active-set changes (N = 10: its QPs change bounds one at a time)."""
+    """Every anchor of the partial refactorization and of the zero skip is in what this
+    CasADi generates, and the solver built with them answers bit for bit as the one
+    rebuilding and refactorizing whole, along a closed loop through active-set changes
+    (N = 10: its QPs change bounds one at a time) and singular steps (N = 4: its cold start
+    factorizes the transposed KKT matrix, measured)."""
     seen: list[str] = []
     edit = nmpc_mod._refactorize_from_change
 
@@ -97,30 +100,38 @@ def test_generated_qrqp_refactorizes_from_the_first_changed_column(
         return out
 
     cfg = with_solver(
-        dataclasses.replace(paper_config, horizon_s=1.0), cache_dir=str(tmp_path / "partial")
+        dataclasses.replace(paper_config, horizon_s=horizon_s), cache_dir=str(tmp_path / "partial")
     )
-    design10 = design_mod.design(cfg, 1.0)
+    design_n = design_mod.design(cfg, 1.0)
     monkeypatch.setattr(nmpc_mod, "_refactorize_from_change", spy)
     with caplog.at_level(logging.WARNING, logger="companion.control.nmpc"):
-        partial = RobustNMPC(cfg, design10)
+        partial = RobustNMPC(cfg, design_n)
     assert len(seen) == 1 and not caplog.records
-    assert seen[0].count("casadi_qr_from(") == 2 and "= NAN;" in seen[0]
+    out = seen[0]
+    assert out.count("casadi_qr_from(") == 2 and out.count("kkt_compare") == 5
+    assert out.count("if (alpha != 0) {") == 2 and out.count("if (alpha == 0) continue;") == 1
     monkeypatch.setattr(nmpc_mod, "_refactorize_from_change", lambda source: source)
-    whole = RobustNMPC(with_solver(cfg, cache_dir=str(tmp_path / "whole")), design10)
+    monkeypatch.setattr(nmpc_mod, "_skip_zero_work", lambda source: source)
+    whole = RobustNMPC(with_solver(cfg, cache_dir=str(tmp_path / "whole")), design_n)
     x = S0
     for k in range(25):
         a, b = partial.solve(x, t_s=0.1 * k), whole.solve(x, t_s=0.1 * k)
         assert a.status == b.status == "solved" and a.iterations == b.iterations
         np.testing.assert_array_equal(a.u, b.u)
+        np.testing.assert_array_equal(partial.backend.res["x"], whole.backend.res["x"])
         x = b.x_pred[1]
 
 
-def test_partial_refactorization_leaves_unknown_source_alone(caplog) -> None:
+@pytest.mark.parametrize(
+    ("edit", "says"),
+    [("_refactorize_from_change", "factorization"), ("_skip_zero_work", "sensitivity")],
+)
+def test_qrqp_edits_leave_unknown_source_alone(edit: str, says: str, caplog) -> None:
     with caplog.at_level(logging.WARNING, logger="companion.control.nmpc"):
-        assert nmpc_mod._refactorize_from_change("int main(void) { return 0; }\n") == (
+        assert getattr(nmpc_mod, edit)("int main(void) { return 0; }\n") == (
             "int main(void) { return 0; }\n"
         )
-    assert any("factorization" in r.message for r in caplog.records)
+    assert any(says in r.message for r in caplog.records)
 
 
 def test_generated_solver_reports_a_nan_iterate_as_failed(paper_config, design, tmp_path) -> None:
