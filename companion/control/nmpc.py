@@ -787,12 +787,80 @@ def _skip_zero_work(source: str) -> str:
     )
 
 
+# qrqp's dual line search over one segment between breakpoints, as CasADi 3.8 generates it:
+# a pass that finds the blocking dual error, then an axpy that moves the dual errors.
+_QRQP_DUAL_SEGMENT = """    dtau = d->w[j] - tau_k;
+    for (k=0; k<p->qp->nx; ++k) {
+      infeas  = d->infeas[k];
+      tinfeas  = d->tinfeas[k];
+      if (casadi_fabs(tinfeas)<1e-14) {
+        continue;
+      } else if (tinfeas<0) {
+        infeas *= -1;
+        tinfeas *= -1;
+      }
+      new_infeas = infeas + dtau*tinfeas;
+      if (new_infeas > d->edu) {
+        tau1 = casadi_fmax(tau_k, tau_k + (d->edu - infeas)/tinfeas);
+        if (tau1 < d->tau) {
+          d->tau = tau1;
+          du_index = k;
+        }
+      }
+    }
+    casadi_axpy(p->qp->nx, casadi_fmin(d->tau - tau_k, dtau), d->tinfeas, d->infeas);
+"""
+_QRQP_DUAL_SEGMENT_ONE_PASS = """    dtau = d->w[j] - tau_k;
+    for (k=0; k<p->qp->nx; ++k) {
+      tinfeas  = d->tinfeas[k];
+      new_infeas = d->infeas[k] + dtau*tinfeas;
+      d->sens[k] = new_infeas;
+      if (tinfeas >= 1e-14 ? new_infeas > d->edu
+          : (tinfeas <= -1e-14 && -new_infeas > d->edu)) {
+        infeas  = d->infeas[k];
+        if (tinfeas<0) {
+          infeas *= -1;
+          tinfeas *= -1;
+        }
+        tau1 = casadi_fmax(tau_k, tau_k + (d->edu - infeas)/tinfeas);
+        if (tau1 < d->tau) {
+          d->tau = tau1;
+          du_index = k;
+        }
+      }
+    }
+    if (casadi_fmin(d->tau - tau_k, dtau) == dtau) {
+      casadi_copy(d->sens, p->qp->nx, d->infeas);
+    } else {
+      casadi_axpy(p->qp->nx, casadi_fmin(d->tau - tau_k, dtau), d->tinfeas, d->infeas);
+    }
+"""
+
+
+def _one_pass_dual_blocking(source: str) -> str:
+    """``source`` with qrqp's dual line search moving the dual errors in the pass that checks
+    them; unchanged (and logged) when the anchor is not there exactly once.
+
+    Each segment between two dual breakpoints costs two passes over the dual errors: the
+    check, then the move by the segment's length (an axpy). The check computes the moved
+    value anyway; it is now kept (in ``sens``, which is recomputed before it is read again)
+    and copied in when the segment is taken whole, the usual case, so the numbers are the
+    same. The N = 20 transients traverse about 12 segments a line search (338 in 28 line
+    searches, traced); this takes 3 % off them (replayed), with the same iterates bit for
+    bit."""
+    if source.count(_QRQP_DUAL_SEGMENT) != 1:
+        log.warning("qrqp's dual line search not found in the generated code: left as generated")
+        return source
+    return source.replace(_QRQP_DUAL_SEGMENT, _QRQP_DUAL_SEGMENT_ONE_PASS)
+
+
 def _edit_generated(source: str) -> str:
-    """The generated solver's source with its edits (its report, qrqp's dual blocking, the
-    arithmetic on zeros it skips and its partial refactorization). The zero skip comes first:
-    the partial QR is a copy of the edited whole one."""
-    edited = _skip_zero_work(_floor_dual_blocking(_report_convergence(source)))
-    return _refactorize_from_change(edited)
+    """The generated solver's source with its edits (its report, qrqp's dual floor and
+    one-pass dual line search, the arithmetic on zeros it skips and its partial
+    refactorization). The zero skip comes first: the partial QR is a copy of the edited whole
+    one."""
+    edited = _one_pass_dual_blocking(_floor_dual_blocking(_report_convergence(source)))
+    return _refactorize_from_change(_skip_zero_work(edited))
 
 
 class _GeneratedBackend:
@@ -804,8 +872,9 @@ class _GeneratedBackend:
     infeasibility it tested last into its ``lam_p`` output, and success is judged there as
     CasADi's sqpmethod judges it (both <= tol); another keeps qrqp's line search from cycling
     at round-off (:func:`_floor_dual_blocking`), a third has qrqp rebuild and refactorize its
-    KKT matrix from the first changed column only (:func:`_refactorize_from_change`), a fourth
-    skips arithmetic on zeros (:func:`_skip_zero_work`). Its NLP functions
+    KKT matrix from the first changed column only (:func:`_refactorize_from_change`), two more
+    skip arithmetic on zeros (:func:`_skip_zero_work`) and a pass of its dual line search
+    (:func:`_one_pass_dual_blocking`). Its NLP functions
     are built per stage (:mod:`staged`) when the problem allows. Raises RuntimeError when
     this machine cannot compile it (the caller then uses :class:`_NlpsolBackend`).
     """

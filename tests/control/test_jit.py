@@ -86,11 +86,11 @@ def test_dual_floor_leaves_unknown_source_alone(caplog) -> None:
 def test_generated_qrqp_refactorizes_from_the_first_changed_column(
     horizon_s: float, paper_config, design, tmp_path, monkeypatch, caplog
 ) -> None:
-    """Every anchor of the partial refactorization and of the zero skip is in what this
-    CasADi generates, and the solver built with them answers bit for bit as the one
-    rebuilding and refactorizing whole, along a closed loop through active-set changes
-    (N = 10: its QPs change bounds one at a time) and singular steps (N = 4: its cold start
-    factorizes the transposed KKT matrix, measured)."""
+    """Every anchor of the partial refactorization, the zero skip and the one-pass dual line
+    search is in what this CasADi generates, and the solver built with them answers bit for
+    bit as the one rebuilding and refactorizing whole with the generated line search, along a
+    closed loop through active-set changes (N = 10: its QPs change bounds one at a time) and
+    singular steps (N = 4: its cold start factorizes the transposed KKT matrix, measured)."""
     seen: list[str] = []
     edit = nmpc_mod._refactorize_from_change
 
@@ -110,8 +110,10 @@ def test_generated_qrqp_refactorizes_from_the_first_changed_column(
     out = seen[0]
     assert out.count("casadi_qr_from(") == 2 and out.count("kkt_compare") == 5
     assert out.count("if (alpha != 0) {") == 2 and out.count("if (alpha == 0) continue;") == 1
+    assert out.count("casadi_copy(d->sens, p->qp->nx, d->infeas);") == 1
     monkeypatch.setattr(nmpc_mod, "_refactorize_from_change", lambda source: source)
     monkeypatch.setattr(nmpc_mod, "_skip_zero_work", lambda source: source)
+    monkeypatch.setattr(nmpc_mod, "_one_pass_dual_blocking", lambda source: source)
     whole = RobustNMPC(with_solver(cfg, cache_dir=str(tmp_path / "whole")), design_n)
     x = S0
     for k in range(25):
@@ -124,7 +126,11 @@ def test_generated_qrqp_refactorizes_from_the_first_changed_column(
 
 @pytest.mark.parametrize(
     ("edit", "says"),
-    [("_refactorize_from_change", "factorization"), ("_skip_zero_work", "sensitivity")],
+    [
+        ("_refactorize_from_change", "factorization"),
+        ("_skip_zero_work", "sensitivity"),
+        ("_one_pass_dual_blocking", "dual line search"),
+    ],
 )
 def test_qrqp_edits_leave_unknown_source_alone(edit: str, says: str, caplog) -> None:
     with caplog.at_level(logging.WARNING, logger="companion.control.nmpc"):
