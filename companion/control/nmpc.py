@@ -640,8 +640,7 @@ _QRQP_KKT_COPY = """    for (k=kkt_colind[i]; k<kkt_colind[i+1]; ++k) {
       d->nz_kkt[k] = d->w[kkt_row[k]];
       d->w[kkt_row[k]] = 0;
     }"""
-_QRQP_KKT_MARKED = """    d->iw[i] = 0;
-    for (k=kkt_colind[i]; k<kkt_colind[i+1]; ++k) {
+_QRQP_KKT_MARKED = """    for (k=kkt_colind[i]; k<kkt_colind[i+1]; ++k) {
       if (d->nz_kkt[k] != d->w[kkt_row[k]]) d->iw[i] = 1;
       d->nz_kkt[k] = d->w[kkt_row[k]];
       d->w[kkt_row[k]] = 0;
@@ -829,10 +828,11 @@ _QRQP_DUAL_SEGMENT_ONE_PASS = """    dtau = d->w[j] - tau_k;
         }
       }
     }
-    if (casadi_fmin(d->tau - tau_k, dtau) == dtau) {
+    tau1 = casadi_fmin(d->tau - tau_k, dtau);  /* this segment's step */
+    if (tau1 == dtau) {
       casadi_copy(d->sens, p->qp->nx, d->infeas);
     } else {
-      casadi_axpy(p->qp->nx, casadi_fmin(d->tau - tau_k, dtau), d->tinfeas, d->infeas);
+      casadi_axpy(p->qp->nx, tau1, d->tinfeas, d->infeas);
     }
 """
 

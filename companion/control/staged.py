@@ -70,7 +70,7 @@ def oracle_functions(nlp: StagedNLP, reference: ca.Function) -> list[ca.Function
     parts = _Parts(nlp)
     functions = []
     for name in ("nlp", *reference.get_function()):
-        ref = reference.oracle() if name == "nlp" else reference.get_function(name)
+        ref = _reference(reference, name)
         unknown = [o for o in ref.name_out() if o not in _OUTPUTS]
         if unknown:
             raise ValueError(f"{name}: no staged form of {unknown}")
@@ -87,8 +87,7 @@ def max_deviation(functions: Sequence[ca.Function], reference: ca.Function, seed
     rng = np.random.default_rng(seed)
     worst = 0.0
     for fn in functions:
-        name = fn.name()
-        ref = reference.oracle() if name == "nlp" else reference.get_function(name)
+        ref = _reference(reference, fn.name())
         for _ in range(2):
             args = [
                 rng.normal(size=ref.nnz_in(i)) * (0.3 if ref.name_in(i) in ("x", "p") else 1e3)
@@ -104,6 +103,11 @@ def max_deviation(functions: Sequence[ca.Function], reference: ca.Function, seed
                 if err.size:
                     worst = max(worst, float(np.nan_to_num(err, nan=np.inf).max()))
     return worst
+
+
+def _reference(solver: ca.Function, name: str) -> ca.Function:
+    """``solver``'s own function ``name`` (its oracle for ``nlp``)."""
+    return solver.oracle() if name == "nlp" else solver.get_function(name)
 
 
 @dataclass(frozen=True)
@@ -181,7 +185,6 @@ class _Parts:
             ca.Sparsity.dense(ng, 1),
             [[(c.out, c.rows, [0]) for c in self.calls], [(g0_mx, range(ng), [0])]],
         )
-        self.lam_g = mlg
 
     def output(self, name: str, sp: ca.Sparsity) -> Any:
         if name == "f":
@@ -197,10 +200,11 @@ class _Parts:
             layers = [[(c.hess, c.idx, c.idx) for c in group] for group in self._disjoint()]
             return _assemble(sp, [*layers, [(self.hess0, range(self.nw), range(self.nw))]])
         # The Lagrangian's gradient, w (grad_gamma_x) or p (grad_gamma_p) part.
+        lam_g = self.inputs["lam_g"]
         shift = 0 if name == "grad_gamma_x" else self.nw
         size = self.nw if name == "grad_gamma_x" else self.nwp - self.nw
         layers = [
-            [(ca.mtimes(c.jac.T, self.lam_g[c.rows.tolist()]), c.idx - shift, [0]) for c in group]
+            [(ca.mtimes(c.jac.T, lam_g[c.rows.tolist()]), c.idx - shift, [0]) for c in group]
             for group in self._disjoint()
         ]
         inline = self.grad_l0_w if name == "grad_gamma_x" else self.grad_l0_p
