@@ -1,4 +1,5 @@
-"""``companion calibrate-lag --profile P [--instance N] [--log-dir D] [--tilt-deg 3] [--steps 4]``:
+"""``companion calibrate-lag --profile P [--instance N] [--log-dir D] [--tilt-deg 3] [--steps 4]
+[--thrust-doublets 2]``:
 measure the lags the servo's profile keys ``servo.attitude_lag_s``, ``thrust_lag_s`` and
 ``actuation_delay_s`` describe.
 
@@ -6,7 +7,9 @@ With the vehicle hovering (taken off to ``supervisor.takeoff_altitude_m`` first 
 profile allows arming, ``supervisor.auto``; never armed otherwise), it streams level attitude
 setpoints at the profile's hover thrust, takes OFFBOARD, and flies ``--steps`` roll and as
 many pitch excursions of +-``--tilt-deg`` (each held 1 s, level 1 s between, back to the
-start point after every pair) and two thrust doublets of +-8 % of the hover thrust; then it
+start point after every pair) and ``--thrust-doublets`` doublets of +-8 % of the hover
+thrust (recentred after every pair; with 1 cm/s of velocity noise at 30-50 Hz, six steps
+put the thrust's mean delay within about 3 ms, one standard deviation); then it
 hands the vehicle back (hold), as the daemon does on exit. Every step is fitted with a pure
 delay and a first-order lag, and its mean delay measured (:mod:`companion.lagfit`): the tilt
 on the ATTITUDE telemetry, the thrust on the derivative of the LOCAL_POSITION_NED velocity
@@ -56,6 +59,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--steps", type=int, default=4, help=f"excursions per axis, 1..{MAX_STEPS} (alternating)"
     )
+    p.add_argument(
+        "--thrust-doublets",
+        type=int,
+        default=2,
+        help=f"thrust doublets, 1..{MAX_STEPS} (three fitted steps each)",
+    )
     p.add_argument("-v", "--verbose", action="store_true")
     return p
 
@@ -67,6 +76,8 @@ def _bad_args(args: argparse.Namespace) -> str | None:
         return f"--tilt-deg must be in 0.5..{MAX_TILT_DEG:g} (a bounded test, not a flight)"
     if not 1 <= args.steps <= MAX_STEPS:
         return f"--steps must be in 1..{MAX_STEPS}"
+    if not 1 <= args.thrust_doublets <= MAX_STEPS:
+        return f"--thrust-doublets must be in 1..{MAX_STEPS}"
     return None
 
 
@@ -172,10 +183,17 @@ def _result(profile: Any, args: argparse.Namespace) -> tuple[int, dict[str, Any]
 
     if args.log_dir is not None:
         args.log_dir.mkdir(parents=True, exist_ok=True)
-    doc: dict[str, Any] = {"ok": False, "tilt_deg": args.tilt_deg, "steps_per_axis": args.steps}
+    doc: dict[str, Any] = {
+        "ok": False,
+        "tilt_deg": args.tilt_deg,
+        "steps_per_axis": args.steps,
+        "thrust_doublets": args.thrust_doublets,
+    }
     tilt = math.radians(args.tilt_deg)
     try:
-        flight = LagFlight(profile, args.instance, tilt, args.steps, args.log_dir)
+        flight = LagFlight(
+            profile, args.instance, tilt, args.steps, args.log_dir, args.thrust_doublets
+        )
     except ProfileError as exc:
         print(f"companion calibrate-lag: {exc}", file=sys.stderr)
         return 2, {**doc, "error": str(exc)}

@@ -126,6 +126,7 @@ class LagFlight:
         tilt_rad: float,
         steps: int,
         log_dir: Path | None = None,
+        doublets: int = 2,
     ) -> None:
         self.profile = profile
         cfg = with_instance(profile.link, instance)
@@ -134,7 +135,9 @@ class LagFlight:
         self.hover = profile.control.output.hover_thrust
         self.link: VehicleLink = make_link(cfg, hover_thrust=self.hover)
         self.tilt_rad = tilt_rad
-        self.rec = Recording(schedule(tilt_rad, steps, HOLD_S, THRUST_FRACTION), self.hover)
+        self.rec = Recording(
+            schedule(tilt_rad, steps, HOLD_S, THRUST_FRACTION, doublets), self.hover
+        )
         self.recorder = Recorder(self.rec)
         self.limits = limits_for(tilt_rad, HOLD_S)
         self.handed_back: bool | None = None  # None: OFFBOARD was never ours

@@ -52,17 +52,22 @@ class Segment:
     step: str | None = None
 
 
-def schedule(tilt_rad: float, steps: int, hold_s: float, thrust_fraction: float) -> list[Segment]:
+def schedule(
+    tilt_rad: float, steps: int, hold_s: float, thrust_fraction: float, doublets: int = 2
+) -> list[Segment]:
     """The calibration, in order: a level settle; per axis (roll, then pitch) ``steps`` tilt
     excursions of alternating sign (level -> +-tilt -> level: two fitted steps each), back to
     the start point after every pair (the +- pair cancels the velocity it builds, the recentre
-    the drift); then two thrust doublets (+f, -f, 0, then -f, +f, 0 of the hover thrust, open
-    loop: six fitted steps; each doublet takes back the velocity it gains, the second the
-    height the first climbed) and a last recentre."""
+    the drift); then ``doublets`` thrust doublets of alternating sign (+f, -f, 0, then -f, +f,
+    0 of the hover thrust, ...; open loop: three fitted steps each; each doublet takes back
+    the velocity it gains, the next the height it climbed), back to the start point after
+    every pair and at the end."""
     if not 0.0 < tilt_rad <= math.radians(MAX_TILT_DEG):
         raise ValueError(f"tilt must be in (0, {MAX_TILT_DEG:g}] deg")
-    if steps < 1 or hold_s <= 0.0 or not 0.0 < thrust_fraction < 0.5:
-        raise ValueError("need steps >= 1, hold_s > 0 and thrust_fraction in (0, 0.5)")
+    if steps < 1 or doublets < 1 or hold_s <= 0.0 or not 0.0 < thrust_fraction < 0.5:
+        raise ValueError(
+            "need steps >= 1, doublets >= 1, hold_s > 0 and thrust_fraction in (0, 0.5)"
+        )
     level = Segment("attitude", hold_s)
     recentre = Segment("recentre", RECENTRE_MAX_S)
     out = [level]
@@ -74,13 +79,18 @@ def schedule(tilt_rad: float, steps: int, hold_s: float, thrust_fraction: float)
             out.append(Segment("attitude", hold_s, step=axis))
             if i % 2 == 1 or i == steps - 1:
                 out += [recentre, level]
-    # Thrust: the collective is frozen (open loop) from a short level segment before the
-    # doublet on, which gives the first step its baseline.
-    out.append(Segment("attitude", 0.5 * hold_s, hold_altitude=False))
-    f = thrust_fraction
-    for offset in (f, -f, 0.0, -f, f, 0.0):
-        out.append(Segment("attitude", hold_s, thrust_offset=offset, hold_altitude=False,
-                           step="thrust"))  # fmt: skip
+    # Thrust: the collective is frozen (open loop) from a short level segment before a pair
+    # of doublets on, which gives the first step its baseline; the pair is closed by a
+    # recentre, so that a hover thrust not quite right drifts for two doublets at most.
+    for i in range(doublets):
+        if i % 2 == 0:
+            if i > 0:
+                out += [recentre, level]
+            out.append(Segment("attitude", 0.5 * hold_s, hold_altitude=False))
+        f = thrust_fraction if i % 2 == 0 else -thrust_fraction
+        for offset in (f, -f, 0.0):
+            out.append(Segment("attitude", hold_s, thrust_offset=offset, hold_altitude=False,
+                               step="thrust"))  # fmt: skip
     out.append(recentre)
     return out
 

@@ -151,19 +151,22 @@ def test_measured_lags_match_the_sitl_and_the_vehicle_is_handed_back(tmp_path: P
     truth = tmp_path / "truth.csv"
     with running_sitl("--no-camera", "--truth-log", str(truth), *NOISE, scenario="ground",
                       speed=SPEED) as sitl:  # fmt: skip
-        code, doc, err = finish(calibrate(PROFILE, sitl.instance, tmp_path / "log"), 180)
+        proc = calibrate(PROFILE, sitl.instance, tmp_path / "log", "--thrust-doublets", "6")
+        code, doc, err = finish(proc, 180)
     assert code == 0, err
     assert doc["ok"] and doc["handed_back"] is True
     used = [s for s in doc["steps"] if s["used"]]
     assert sum(s["axis"] in ("roll", "pitch") for s in used) >= 12  # of 16
-    assert sum(s["axis"] == "thrust" for s in used) >= 4  # of 6
+    assert sum(s["axis"] == "thrust" for s in used) >= 12  # of 18
     # Tolerances. What separates the tool's figure from the model's: its send times are the
     # companion's estimate of the autopilot clock (at 2x, loopback latency and the SITL's
     # pacing jitter: a few ms of simulated time, more when the machine stalls the SITL); the
     # 50 Hz telemetry with 0.002 rad of noise (one step's area: 5 ms standard deviation, the
     # median of 16: under 2 ms). 10 ms is 10 % of the tilt's mean delay. The thrust's figure
-    # is the six steps fitted together: with 0.01 m/s of velocity noise one step's is good to
-    # 11 ms (standard deviation, tests/tools/test_lagfit.py), six together to about 3 ms.
+    # is the steps fitted together: with 0.01 m/s of velocity noise one step's is good to
+    # 11 ms (standard deviation, tests/tools/test_lagfit.py). Measured here (SITL at 2x): the
+    # default six steps were -2.6 ms off on average with a 2.9 ms standard deviation (20 runs;
+    # one CI run failed at -8.7 ms), these 18 -1.9 ms and 1.8 ms (12 runs): 8 ms is 3.4 of them.
     assert doc["attitude_mean_delay_s"] == pytest.approx(true_tilt, abs=0.010)
     # T2 (the servo's attitude_lag_t2_s2 before the pure delay is taken out): the median of
     # the tilt steps' second moments, good to 1e-3 s^2 with this noise (tests/tools), plus the
@@ -257,7 +260,13 @@ def test_sigint_hands_the_vehicle_back(tmp_path: Path) -> None:
 
 
 def test_bad_options_exit_2_before_connecting(tmp_path: Path) -> None:
-    for extra in (("--tilt-deg", "12"), ("--steps", "0"), ("--tilt-deg", "nan")):
+    bad = (
+        ("--tilt-deg", "12"),
+        ("--steps", "0"),
+        ("--tilt-deg", "nan"),
+        ("--thrust-doublets", "0"),
+    )
+    for extra in bad:
         proc = calibrate(PROFILE, 0, tmp_path / "log", *extra)
         _, err = proc.communicate(timeout=30)
         assert proc.returncode == 2, extra

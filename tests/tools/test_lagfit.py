@@ -195,6 +195,19 @@ def test_schedule_alternates_signs_recentres_after_pairs_and_ends_with_thrust_do
     assert [s.thrust_offset for s in segs if s.step == "thrust"] == [0.08, -0.08, 0, -0.08, 0.08, 0]
     assert not any(s.hold_altitude for s in segs if s.step == "thrust")
     assert segs[-1].kind == "recentre"
+    # More doublets alternate in sign and are recentred after every pair: the open-loop
+    # collective never runs for more than two doublets.
+    more = schedule(TILT, 1, 1.0, 0.08, doublets=3)
+    assert [s.thrust_offset for s in more if s.step == "thrust"] == [
+        0.08, -0.08, 0, -0.08, 0.08, 0, 0.08, -0.08, 0
+    ]  # fmt: skip
+    open_loop = 0
+    for s in more:
+        open_loop = open_loop + 1 if s.step == "thrust" else 0
+        assert open_loop <= 6
+    assert more[-1].kind == "recentre"
+    with pytest.raises(ValueError, match="doublets"):
+        schedule(TILT, 1, 1.0, 0.08, doublets=0)
     with pytest.raises(ValueError):
         schedule(math.radians(MAX_TILT_DEG + 0.1), 2, 1.0, 0.08)
 
