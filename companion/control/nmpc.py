@@ -48,6 +48,7 @@ from companion.control import visibility as vis
 from companion.control.config import ControlConfig, SolverConfig
 from companion.control.design import Design, design_inputs, fingerprint
 from companion.control.jit import compiled_solver_library, generated_solver_library
+from companion.control.kkt_order import stage_ordered_qr
 from companion.control.model import NU, NX, X_REF, f_casadi, rk4
 
 log = logging.getLogger(__name__)
@@ -854,13 +855,38 @@ def _one_pass_dual_blocking(source: str) -> str:
     return source.replace(_QRQP_DUAL_SEGMENT, _QRQP_DUAL_SEGMENT_ONE_PASS)
 
 
-def _edit_generated(source: str) -> str:
+def _edit_generated(source: str, var_key: np.ndarray | None = None) -> str:
     """The generated solver's source with its edits (its report, qrqp's dual floor and
     one-pass dual line search, the arithmetic on zeros it skips and its partial
-    refactorization). The zero skip comes first: the partial QR is a copy of the edited whole
-    one."""
+    refactorization) and, with ``var_key`` (:func:`_stage_keys`), qrqp's KKT columns in stage
+    order (:func:`companion.control.kkt_order.stage_ordered_qr`). The zero skip comes first:
+    the partial QR is a copy of the edited whole one."""
     edited = _one_pass_dual_blocking(_floor_dual_blocking(_report_convergence(source)))
+    if var_key is not None:
+        edited = stage_ordered_qr(edited, var_key)
     return _refactorize_from_change(_skip_zero_work(edited))
+
+
+def _ipopt_first(cfg: SolverConfig, n: int) -> bool:
+    """A cold start tries the IPOPT rescue first (``cold_start``; the rescue must exist)."""
+    rescued = cfg.method == "sqpmethod" and cfg.rescue == "ipopt" and not cfg.rti
+    auto = cfg.cold_start == "auto" and n >= LONG_HORIZON_N
+    return rescued and (cfg.cold_start == "ipopt" or auto)
+
+
+def _stage_keys(layout: ProblemLayout) -> np.ndarray:
+    """The stage-order key of each variable (:func:`kkt_order.stage_order`): stage k's x_k,
+    then u_k, then its slacks (e_k, l_k). Sigma is outside the stages: the terminal row,
+    which couples it with x_N, then goes last with it (the recorded N = 20 t = 3 s transient
+    took 0.82 of its time in CasADi's order so, 1.06 with that row before x_N: measured)."""
+    key = np.full(layout.nw, np.inf)
+    for k in range(1, layout.n + 1):
+        key[layout.x_index(k)] = 2.0 * k
+    for k in range(layout.n):
+        key[layout.u_index(k)] = 2.0 * k + 0.25
+    for block in (layout.vis_slack_index, layout.level_slack_index):
+        key[block] = 2.0 * np.arange(block.stop - block.start) + 0.5
+    return key
 
 
 class _GeneratedBackend:
@@ -874,7 +900,8 @@ class _GeneratedBackend:
     at round-off (:func:`_floor_dual_blocking`), a third has qrqp rebuild and refactorize its
     KKT matrix from the first changed column only (:func:`_refactorize_from_change`), two more
     skip arithmetic on zeros (:func:`_skip_zero_work`) and a pass of its dual line search
-    (:func:`_one_pass_dual_blocking`). Its NLP functions
+    (:func:`_one_pass_dual_blocking`); from N = 10 qrqp factorizes in stage order
+    (:mod:`companion.control.kkt_order`). Its NLP functions
     are built per stage (:mod:`staged`) when the problem allows. Raises RuntimeError when
     this machine cannot compile it (the caller then uses :class:`_NlpsolBackend`).
     """
@@ -896,8 +923,14 @@ class _GeneratedBackend:
                 # a loaded oracle unless told not to build it.
                 with _quiet_stdout():
                     solver = ca.nlpsol(name, plugin, str(loaded), opts | {"no_nlp_grad": True})
+        # Stage order only where no cold start runs qrqp: from the local law's rollout its
+        # KKT matrices are singular, and qrqp's singular step, which depends on the column
+        # order, then failed (N = 4, stage order: 4 of 4 cold starts went to the backup, 11
+        # SQP iterations instead of 6; its other solves no faster, medians 0.116-0.136 ms
+        # against 0.125-0.136). From N = 10, 15-30 % off the N = 20 median and p99 (measured).
+        keys = _stage_keys(problem.layout) if _ipopt_first(cfg, problem.layout.n) else None
         lib = generated_solver_library(
-            [solver], f"{name}_gen", cfg.cache_dir, _edit_generated, oracle
+            [solver], f"{name}_gen", cfg.cache_dir, lambda s: _edit_generated(s, keys), oracle
         )
         if lib is None:
             raise RuntimeError("the generated solver could not be compiled")
@@ -1050,8 +1083,7 @@ class RobustNMPC:
         self._warm_src: _Backend = self.backend
         backup = [(self.backup, False)] if self.backup is not None else []
         rescue = [(self.rescue, False)] if self.rescue is not None else []
-        auto = cfg.cold_start == "auto" and self.layout.n >= LONG_HORIZON_N
-        ipopt_first = bool(rescue) and (cfg.cold_start == "ipopt" or auto)
+        ipopt_first = bool(rescue) and _ipopt_first(cfg, self.layout.n)
         # The attempts of a solve (backend, from the cold start?), by "warm start available".
         self._plans: dict[bool, tuple[tuple[_Backend, bool], ...]] = {
             False: (*rescue, (self.backend, False), *backup)
