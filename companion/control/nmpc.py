@@ -927,7 +927,7 @@ class _GeneratedBackend:
         # KKT matrices are singular, and qrqp's singular step, which depends on the column
         # order, then failed (N = 4, stage order: 4 of 4 cold starts went to the backup, 11
         # SQP iterations instead of 6; its other solves no faster, medians 0.116-0.136 ms
-        # against 0.125-0.136). From N = 10, 15-30 % off the N = 20 median and p99 (measured).
+        # against 0.125-0.136). From N = 10: 9-35 % off the N = 20 median and p99 (measured).
         keys = _stage_keys(problem.layout) if _ipopt_first(cfg, problem.layout.n) else None
         lib = generated_solver_library(
             [solver], f"{name}_gen", cfg.cache_dir, lambda s: _edit_generated(s, keys), oracle
@@ -1083,7 +1083,7 @@ class RobustNMPC:
         self._warm_src: _Backend = self.backend
         backup = [(self.backup, False)] if self.backup is not None else []
         rescue = [(self.rescue, False)] if self.rescue is not None else []
-        ipopt_first = bool(rescue) and _ipopt_first(cfg, self.layout.n)
+        ipopt_first = _ipopt_first(cfg, self.layout.n)  # the rescue exists then
         # The attempts of a solve (backend, from the cold start?), by "warm start available".
         self._plans: dict[bool, tuple[tuple[_Backend, bool], ...]] = {
             False: (*rescue, (self.backend, False), *backup)
