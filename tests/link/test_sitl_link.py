@@ -12,6 +12,7 @@ import itertools
 import math
 import random
 import socket
+import statistics
 import time
 
 import pytest
@@ -464,6 +465,12 @@ def test_setpoint_stream_keeps_20_hz_of_autopilot_time_at_10x():
     assert measured_rate > 5.0  # well faster than real time, whatever the machine's load
     assert estimated_rate == pytest.approx(measured_rate, rel=0.1)
     stamps = [s.autopilot_us for s in sent]
+    gaps = [b - a for a, b in itertools.pairwise(stamps)]
+    # The pacing: the median interval is the period of autopilot time (a wall-paced stream
+    # would be 10 times longer). A stall longer than a period (5 ms of wall time here) drops
+    # the ticks it covers rather than bursting them, which lowers the mean rate on a loaded
+    # machine (16.5 Hz once in CI on two cores): the mean is bounded below, the gaps above.
+    assert statistics.median(gaps) == pytest.approx(50_000, rel=0.1)  # us of autopilot time
     rate_ap = (len(stamps) - 1) / ((stamps[-1] - stamps[0]) / 1e6)
-    assert rate_ap == pytest.approx(20.0, rel=0.1)
-    assert max(b - a for a, b in itertools.pairwise(stamps)) < 150_000  # us of autopilot time
+    assert 15.0 < rate_ap < 22.0
+    assert max(gaps) < 150_000
