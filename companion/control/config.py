@@ -127,11 +127,15 @@ class SolverConfig:
     options: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        rescued = self.method == "sqpmethod" and self.rescue == "ipopt" and not self.rti
-        if self.cold_start == "ipopt" and not rescued:
+        if self.cold_start == "ipopt" and not self.ipopt_rescued:
             raise ProfileError(
                 "cold_start", "ipopt needs method: sqpmethod, rescue: ipopt and rti: false"
             )
+
+    @property
+    def ipopt_rescued(self) -> bool:
+        """An IPOPT rescue backs the solver up (only a full SQP has one)."""
+        return self.method == "sqpmethod" and self.rescue == "ipopt" and not self.rti
 
 
 @dataclass(frozen=True)

@@ -116,26 +116,23 @@ def stage_ordered_qr(source: str, var_key: Sequence[float]) -> str:
     (:func:`stage_order`) where that models less work than CasADi's own; unchanged (and
     logged) when its set-up is not found as expected, or the problem is not the size of
     ``var_key``. The same QP solution, to round-off (the pivots come in another order)."""
-    names = {}
+    names, arrays = {}, {}
     for key, pattern in _SETUP.items():
         found = pattern.findall(source)
         # Each array must be qrqp's own: its #define, its definition and this line (A^T's may
         # be shared: it is only read).
-        shared = key == "at"
-        if len(found) != 1 or (not shared and len(re.findall(rf"\b{found[0]}\b", source)) != 3):
+        own = len(found) == 1 and (key == "at" or len(re.findall(rf"\b{found[0]}\b", source)) == 3)
+        array = _array(source, found[0]) if own else None
+        if array is None:
             log.warning("qrqp's symbolic QR not found in the generated code: left as generated")
             return source
-        names[key] = found[0]
-    arrays = {key: _array(source, name) for key, name in names.items()}
-    if any(a is None for a in arrays.values()):
-        log.warning("qrqp's symbolic QR not found in the generated code: left as generated")
-        return source
-    at, kkt = (_sparsity(arrays[k][1]) for k in ("at", "kkt"))  # type: ignore[index]
+        names[key], arrays[key] = found[0], array
+    at, kkt = (_sparsity(arrays[k][1]) for k in ("at", "kkt"))
     nx = at.size1()
     if nx != len(var_key) or kkt.size1() != nx + at.size2():
         log.warning("qrqp's symbolic QR is not this problem's: left as generated")
         return source
-    v_amd, r_amd = _sparsity(arrays["v"][1]), _sparsity(arrays["r"][1])  # type: ignore[index]
+    v_amd, r_amd = _sparsity(arrays["v"][1]), _sparsity(arrays["r"][1])
     v, r, prinv, pc = ordered_factors(kkt, stage_order(kkt, nx, var_key))
     amd_work, stage_work = qr_work(v_amd, r_amd).sum(), qr_work(v, r).sum()
     # A structurally singular order would need rows beyond the matrix's, which qrqp's work
@@ -147,7 +144,7 @@ def stage_ordered_qr(source: str, var_key: Sequence[float]) -> str:
     log.debug("qrqp's KKT QR in stage order: modelled work %.0f, AMD's %.0f", stage_work, amd_work)
     new = {"v": _flat(v), "r": _flat(r), "prinv": prinv, "pc": pc}
     # Replace from the end so that the earlier matches' offsets stay valid.
-    for key in sorted(new, key=lambda k: arrays[k][0].start(), reverse=True):  # type: ignore[index]
-        m = arrays[key][0]  # type: ignore[index]
+    for key in sorted(new, key=lambda k: arrays[k][0].start(), reverse=True):
+        m = arrays[key][0]
         source = source[: m.start()] + _definition(names[key], new[key]) + source[m.end() :]
     return source

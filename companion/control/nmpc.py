@@ -868,10 +868,9 @@ def _edit_generated(source: str, var_key: np.ndarray | None = None) -> str:
 
 
 def _ipopt_first(cfg: SolverConfig, n: int) -> bool:
-    """A cold start tries the IPOPT rescue first (``cold_start``; the rescue must exist)."""
-    rescued = cfg.method == "sqpmethod" and cfg.rescue == "ipopt" and not cfg.rti
+    """A cold start at horizon ``n`` tries the IPOPT rescue first (``cold_start``)."""
     auto = cfg.cold_start == "auto" and n >= LONG_HORIZON_N
-    return rescued and (cfg.cold_start == "ipopt" or auto)
+    return cfg.ipopt_rescued and (cfg.cold_start == "ipopt" or auto)
 
 
 def _stage_keys(layout: ProblemLayout) -> np.ndarray:
@@ -1072,7 +1071,7 @@ class RobustNMPC:
                 self.problem, backup_cfg, f"nmpc_{cfg.method}_{cfg.backup_qpsol}_n{self.layout.n}"
             )
         self.rescue: _NlpsolBackend | None = None
-        if cfg.method == "sqpmethod" and cfg.rescue == "ipopt" and not cfg.rti:
+        if cfg.ipopt_rescued:
             # Rarely needed, slow but globalized: where full-step SQP cycles (a plan far
             # outside the image under soft rows, a poor guess), IPOPT still converges.
             # max_iter 5 is 100 IPOPT iterations (measured: 25-60 far outside the image).
