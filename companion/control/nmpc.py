@@ -787,9 +787,18 @@ def _skip_zero_work(source: str) -> str:
     )
 
 
-# qrqp's dual line search over one segment between breakpoints, as CasADi 3.8 generates it:
-# a pass that finds the blocking dual error, then an axpy that moves the dual errors.
-_QRQP_DUAL_SEGMENT = """    dtau = d->w[j] - tau_k;
+# qrqp's dual line search as CasADi 3.8 generates it.
+_QRQP_DUAL_BLOCKING = """casadi_int casadi_qrqp_dual_blocking(struct casadi_qrqp_data* d) {
+  casadi_int i, n_tau, j, k, du_index;
+  casadi_real tau_k, dtau, new_infeas, tau1, infeas, tinfeas;
+  const casadi_int *at_colind, *at_row;
+  const struct casadi_qrqp_prob* p = d->prob;
+  at_row = (at_colind = p->sp_at+2) + p->qp->na + 1;
+  n_tau = casadi_qrqp_dual_breakpoints(d, d->w, d->iw, d->tau);
+  du_index = -1;
+  tau_k = 0.;
+  for (j=0; j<n_tau; ++j) {
+    dtau = d->w[j] - tau_k;
     for (k=0; k<p->qp->nx; ++k) {
       infeas  = d->infeas[k];
       tinfeas  = d->tinfeas[k];
@@ -809,59 +818,132 @@ _QRQP_DUAL_SEGMENT = """    dtau = d->w[j] - tau_k;
       }
     }
     casadi_axpy(p->qp->nx, casadi_fmin(d->tau - tau_k, dtau), d->tinfeas, d->infeas);
-"""
-_QRQP_DUAL_SEGMENT_ONE_PASS = """    dtau = d->w[j] - tau_k;
-    for (k=0; k<p->qp->nx; ++k) {
-      tinfeas  = d->tinfeas[k];
-      new_infeas = d->infeas[k] + dtau*tinfeas;
-      d->sens[k] = new_infeas;
-      if (tinfeas >= 1e-14 ? new_infeas > d->edu
-          : (tinfeas <= -1e-14 && -new_infeas > d->edu)) {
-        infeas  = d->infeas[k];
-        if (tinfeas<0) {
-          infeas *= -1;
-          tinfeas *= -1;
-        }
-        tau1 = casadi_fmax(tau_k, tau_k + (d->edu - infeas)/tinfeas);
-        if (tau1 < d->tau) {
-          d->tau = tau1;
-          du_index = k;
+    if (du_index>=0) return du_index;
+    tau_k = d->w[j];
+    i = d->iw[j];
+    if (i<0) break;
+    if (!d->neverzero[i]) {
+      if (i<p->qp->nx) {
+        d->tinfeas[i] -= d->dlam[i];
+      } else {
+        for (k=at_colind[i-p->qp->nx]; k<at_colind[i-p->qp->nx+1]; ++k) {
+          d->tinfeas[at_row[k]] -= d->nz_at[k]*d->dlam[i];
         }
       }
     }
-    tau1 = casadi_fmin(d->tau - tau_k, dtau);  /* this segment's step */
-    if (tau1 == dtau) {
-      casadi_copy(d->sens, p->qp->nx, d->infeas);
-    } else {
-      casadi_axpy(p->qp->nx, tau1, d->tinfeas, d->infeas);
+  }
+  return du_index;
+}
+"""
+# The same search on crossing times. Each dual error moves on a line in the step length tau,
+# v_k(tau) = infeas[k] + tau * tinfeas[k] (infeas holds each line's value at tau = 0 until the
+# end), and blocks where it leaves [-edu, edu] outward: its crossing time, kept in sens
+# (scratch: qrqp recomputes it before it reads it again). A breakpoint changes the slopes of
+# a few errors only; their lines are rebased there and their crossing times recomputed.
+_QRQP_DUAL_BLOCKING_BY_CROSSINGS = """\
+static casadi_real casadi_qrqp_crossing(casadi_real v0, casadi_real t,
+                                        casadi_real edu, casadi_real inf) {
+  if (t >= 1e-14) return (edu - v0)/t;
+  if (t <= -1e-14) return (edu + v0)/(-t);
+  return inf;
+}
+static casadi_real casadi_qrqp_rebase(struct casadi_qrqp_data* d, casadi_int k,
+                                      casadi_real tau, casadi_real dt) {
+  casadi_real v;
+  v = d->infeas[k] + tau*d->tinfeas[k];
+  d->tinfeas[k] -= dt;
+  d->infeas[k] = v - tau*d->tinfeas[k];
+  d->sens[k] = casadi_qrqp_crossing(d->infeas[k], d->tinfeas[k], d->edu, d->prob->inf);
+  return d->sens[k];
+}
+casadi_int casadi_qrqp_dual_blocking(struct casadi_qrqp_data* d) {
+  casadi_int i, n_tau, j, k, du_index;
+  casadi_real tau_k, tau_b, m, tau1, t, v;
+  const casadi_real* c;
+  const casadi_int *at_colind, *at_row;
+  const struct casadi_qrqp_prob* p = d->prob;
+  at_row = (at_colind = p->sp_at+2) + p->qp->na + 1;
+  n_tau = casadi_qrqp_dual_breakpoints(d, d->w, d->iw, d->tau);
+  /* An error whose slope no breakpoint changes crosses before the full step only if it is
+     past edu there: the others need no crossing time (nor its division) unless rebased. */
+  m = p->inf;
+  for (k=0; k<p->qp->nx; ++k) {
+    t = d->tinfeas[k];
+    v = d->infeas[k] + d->tau*t;
+    d->sens[k] = (t >= 1e-14 ? v > d->edu : (t <= -1e-14 && -v > d->edu))
+      ? casadi_qrqp_crossing(d->infeas[k], t, d->edu, p->inf) : p->inf;
+    if (d->sens[k] < m) m = d->sens[k];
+  }
+  c = d->sens;
+  du_index = -1;
+  tau_k = 0.;
+  for (j=0; j<n_tau; ++j) {
+    tau_b = d->w[j];
+    if (m < tau_b) {
+      /* m is a lower bound (a rebase may have delayed the error that set it): rescan. */
+      m = p->inf;
+      for (k=0; k<p->qp->nx; ++k) if (c[k] < m) m = c[k];
     }
+    if (m < tau_b) {
+      /* Blocked in this segment: the first error to block, the lowest index on a tie. */
+      tau1 = casadi_fmax(tau_k, m);
+      for (k=0; k<p->qp->nx; ++k) {
+        if (c[k] < tau_b && casadi_fmax(tau_k, c[k]) == tau1) break;
+      }
+      d->tau = tau1;
+      du_index = k;
+      break;
+    }
+    tau_k = tau_b;
+    i = d->iw[j];
+    if (i<0) break;
+    if (!d->neverzero[i]) {
+      if (i<p->qp->nx) {
+        m = casadi_fmin(m, casadi_qrqp_rebase(d, i, tau_k, d->dlam[i]));
+      } else {
+        for (k=at_colind[i-p->qp->nx]; k<at_colind[i-p->qp->nx+1]; ++k) {
+          m = casadi_fmin(m, casadi_qrqp_rebase(d, at_row[k], tau_k, d->nz_at[k]*d->dlam[i]));
+        }
+      }
+    }
+  }
+  casadi_axpy(p->qp->nx, d->tau, d->tinfeas, d->infeas);
+  return du_index;
+}
 """
 
 
-def _one_pass_dual_blocking(source: str) -> str:
-    """``source`` with qrqp's dual line search moving the dual errors in the pass that checks
-    them; unchanged (and logged) when the anchor is not there exactly once.
+def _dual_blocking_by_crossings(source: str) -> str:
+    """``source`` with qrqp's dual line search on crossing times; unchanged (and logged) when
+    the generated search is not there exactly once.
 
-    Each segment between two dual breakpoints costs two passes over the dual errors: the
-    check, then the move by the segment's length (an axpy). The check computes the moved
-    value anyway; it is now kept (in ``sens``, which is recomputed before it is read again)
-    and copied in when the segment is taken whole, the usual case, so the numbers are the
-    same. The N = 20 transients traverse about 12 segments a line search (338 in 28 line
-    searches, traced); this takes 3 % off them (replayed), with the same iterates bit for
-    bit."""
-    if source.count(_QRQP_DUAL_SEGMENT) != 1:
+    The search walks the step's dual breakpoints (where a multiplier would change sign, about
+    12 a line search in the N = 20 transients) and, in each segment between two of them,
+    moves every dual error and checks it: a pass over all of them per segment. But between
+    two breakpoints every error moves on a line, and a breakpoint changes the slopes of the
+    few errors its constraint touches. So the first time each error leaves the tolerance is
+    computed once (and only for those that would have left it by the full step), a
+    breakpoint recomputes it for the errors it touches, and the errors are moved once, to
+    the step taken. It blocks at the same step on the same error (ties to the lowest index,
+    as the generated pass); the moved errors differ by round-off (one product per error, not
+    one per segment).
+
+    Measured: 9.3 -> 4.4 us a line search in the recorded N = 20 transient (28 a solve); the
+    recorded N = 20 solves 3-10 % faster with the same solution (to 4e-16), closed loop
+    interleaved N = 20 p99 1.66 -> 1.52 ms, N = 4 p99 0.43 -> 0.38 ms, the same inputs."""
+    if source.count(_QRQP_DUAL_BLOCKING) != 1:
         log.warning("qrqp's dual line search not found in the generated code: left as generated")
         return source
-    return source.replace(_QRQP_DUAL_SEGMENT, _QRQP_DUAL_SEGMENT_ONE_PASS)
+    return source.replace(_QRQP_DUAL_BLOCKING, _QRQP_DUAL_BLOCKING_BY_CROSSINGS)
 
 
 def _edit_generated(source: str, var_key: np.ndarray | None = None) -> str:
     """The generated solver's source with its edits (its report, qrqp's dual floor and
-    one-pass dual line search, the arithmetic on zeros it skips and its partial
+    dual line search on crossing times, the arithmetic on zeros it skips and its partial
     refactorization) and, with ``var_key`` (:func:`_stage_keys`), qrqp's KKT columns in stage
     order (:func:`companion.control.kkt_order.stage_ordered_qr`). The zero skip comes first:
     the partial QR is a copy of the edited whole one."""
-    edited = _one_pass_dual_blocking(_floor_dual_blocking(_report_convergence(source)))
+    edited = _dual_blocking_by_crossings(_floor_dual_blocking(_report_convergence(source)))
     if var_key is not None:
         edited = stage_ordered_qr(edited, var_key)
     return _refactorize_from_change(_skip_zero_work(edited))
@@ -897,12 +979,12 @@ class _GeneratedBackend:
     infeasibility it tested last into its ``lam_p`` output, and success is judged there as
     CasADi's sqpmethod judges it (both <= tol); another keeps qrqp's line search from cycling
     at round-off (:func:`_floor_dual_blocking`), a third has qrqp rebuild and refactorize its
-    KKT matrix from the first changed column only (:func:`_refactorize_from_change`), two more
-    skip arithmetic on zeros (:func:`_skip_zero_work`) and a pass of its dual line search
-    (:func:`_one_pass_dual_blocking`); from N = 10 qrqp factorizes in stage order
-    (:mod:`companion.control.kkt_order`). Its NLP functions
-    are built per stage (:mod:`staged`) when the problem allows. Raises RuntimeError when
-    this machine cannot compile it (the caller then uses :class:`_NlpsolBackend`).
+    KKT matrix from the first changed column only (:func:`_refactorize_from_change`), one
+    skips arithmetic on zeros (:func:`_skip_zero_work`) and one runs its dual line search on
+    crossing times (:func:`_dual_blocking_by_crossings`); from N = 10 qrqp factorizes in
+    stage order (:mod:`companion.control.kkt_order`). Its NLP functions are built per stage
+    (:mod:`staged`) when the problem allows. Raises RuntimeError when this machine cannot
+    compile it (the caller then uses :class:`_NlpsolBackend`).
     """
 
     def __init__(self, problem: _Problem, cfg: SolverConfig, name: str):

@@ -86,11 +86,11 @@ def test_dual_floor_leaves_unknown_source_alone(caplog) -> None:
 def test_generated_qrqp_refactorizes_from_the_first_changed_column(
     horizon_s: float, paper_config, design, tmp_path, monkeypatch, caplog
 ) -> None:
-    """Every anchor of the partial refactorization, the zero skip and the one-pass dual line
-    search is in what this CasADi generates, and the solver built with them answers bit for
-    bit as the one rebuilding and refactorizing whole with the generated line search, along a
-    closed loop through active-set changes (N = 10: its QPs change bounds one at a time) and
-    singular steps (N = 4: its cold start factorizes the transposed KKT matrix, measured)."""
+    """Every anchor of the partial refactorization and the zero skip is in what this CasADi
+    generates, and the solver built with them answers bit for bit as the one rebuilding and
+    refactorizing whole, along a closed loop through active-set changes (N = 10: its QPs
+    change bounds one at a time) and singular steps (N = 4: its cold start factorizes the
+    transposed KKT matrix, measured)."""
     seen: list[str] = []
     edit = nmpc_mod._refactorize_from_change
 
@@ -110,10 +110,8 @@ def test_generated_qrqp_refactorizes_from_the_first_changed_column(
     out = seen[0]
     assert out.count("casadi_qr_from(") == 2 and out.count("kkt_compare") == 5
     assert out.count("if (alpha != 0) {") == 2 and out.count("if (alpha == 0) continue;") == 1
-    assert out.count("casadi_copy(d->sens, p->qp->nx, d->infeas);") == 1
     monkeypatch.setattr(nmpc_mod, "_refactorize_from_change", lambda source: source)
     monkeypatch.setattr(nmpc_mod, "_skip_zero_work", lambda source: source)
-    monkeypatch.setattr(nmpc_mod, "_one_pass_dual_blocking", lambda source: source)
     whole = RobustNMPC(with_solver(cfg, cache_dir=str(tmp_path / "whole")), design_n)
     x = S0
     for k in range(25):
@@ -124,12 +122,49 @@ def test_generated_qrqp_refactorizes_from_the_first_changed_column(
         x = b.x_pred[1]
 
 
+@pytest.mark.parametrize("horizon_s", [0.4, 1.0], ids=["N4", "N10"])
+def test_dual_line_search_on_crossing_times_answers_as_the_generated_one(
+    horizon_s: float, paper_config, tmp_path, monkeypatch, caplog
+) -> None:
+    """The generated dual line search is found and replaced, and along a closed loop through
+    active-set changes and singular steps the solver searching on crossing times takes the
+    same iterations to the same solution, to round-off (it moves the dual errors once, not
+    once a segment)."""
+    seen: list[tuple[str, str]] = []
+    edit = nmpc_mod._dual_blocking_by_crossings
+
+    def spy(source: str) -> str:
+        out = edit(source)
+        seen.append((source, out))
+        return out
+
+    cfg = dataclasses.replace(paper_config, horizon_s=horizon_s)
+    design_n = design_mod.design(cfg, 1.0)
+    monkeypatch.setattr(nmpc_mod, "_dual_blocking_by_crossings", spy)
+    with caplog.at_level(logging.WARNING):
+        lines = RobustNMPC(with_solver(cfg, cache_dir=str(tmp_path / "lines")), design_n)
+    assert len(seen) == 1 and not caplog.records
+    source, out = seen[0]
+    assert source.count(nmpc_mod._QRQP_DUAL_BLOCKING) == 1
+    assert out.count("casadi_qrqp_rebase(") == 3 and nmpc_mod._QRQP_DUAL_BLOCKING not in out
+    monkeypatch.setattr(nmpc_mod, "_dual_blocking_by_crossings", lambda source: source)
+    segments = RobustNMPC(with_solver(cfg, cache_dir=str(tmp_path / "segments")), design_n)
+    x, iterations = S0, 0
+    for k in range(25):
+        a, b = lines.solve(x, t_s=0.1 * k), segments.solve(x, t_s=0.1 * k)
+        assert a.status == b.status == "solved" and a.iterations == b.iterations
+        np.testing.assert_allclose(lines.backend.res["x"], segments.backend.res["x"], atol=1e-10)
+        iterations += a.iterations
+        x = b.x_pred[1]
+    assert iterations > 50
+
+
 @pytest.mark.parametrize(
     ("edit", "says"),
     [
         ("_refactorize_from_change", "factorization"),
         ("_skip_zero_work", "sensitivity"),
-        ("_one_pass_dual_blocking", "dual line search"),
+        ("_dual_blocking_by_crossings", "dual line search"),
     ],
 )
 def test_qrqp_edits_leave_unknown_source_alone(edit: str, says: str, caplog) -> None:
