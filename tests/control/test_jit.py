@@ -7,6 +7,7 @@ import logging
 
 import numpy as np
 import pytest
+from source_edits import assert_same_closed_loop, spy_edit
 
 from companion.control import design as design_mod
 from companion.control import jit
@@ -54,15 +55,7 @@ def test_generated_qrqp_line_search_gets_its_dual_floor(
 ) -> None:
     """The anchor of the round-off fix is in what this CasADi generates, and the edit lands
     right after it (a CasADi that moved it would leave qrqp cycling, only logged)."""
-    seen: list[tuple[str, str]] = []
-    floor = nmpc_mod._floor_dual_blocking
-
-    def spy(source: str) -> str:
-        out = floor(source)
-        seen.append((source, out))
-        return out
-
-    monkeypatch.setattr(nmpc_mod, "_floor_dual_blocking", spy)
+    seen = spy_edit(monkeypatch, nmpc_mod, "_floor_dual_blocking")
     with caplog.at_level(logging.WARNING, logger="companion.control.nmpc"):
         nmpc = RobustNMPC(with_solver(paper_config, cache_dir=str(tmp_path)), design)
     assert len(seen) == 1 and not caplog.records
@@ -91,35 +84,21 @@ def test_generated_qrqp_refactorizes_from_the_first_changed_column(
     refactorizing whole, along a closed loop through active-set changes (N = 10: its QPs
     change bounds one at a time) and singular steps (N = 4: its cold start factorizes the
     transposed KKT matrix, measured)."""
-    seen: list[str] = []
-    edit = nmpc_mod._refactorize_from_change
-
-    def spy(source: str) -> str:
-        out = edit(source)
-        seen.append(out)
-        return out
-
     cfg = with_solver(
         dataclasses.replace(paper_config, horizon_s=horizon_s), cache_dir=str(tmp_path / "partial")
     )
     design_n = design_mod.design(cfg, 1.0)
-    monkeypatch.setattr(nmpc_mod, "_refactorize_from_change", spy)
+    seen = spy_edit(monkeypatch, nmpc_mod, "_refactorize_from_change")
     with caplog.at_level(logging.WARNING, logger="companion.control.nmpc"):
         partial = RobustNMPC(cfg, design_n)
     assert len(seen) == 1 and not caplog.records
-    out = seen[0]
+    out = seen[0][1]
     assert out.count("casadi_qr_from(") == 2 and out.count("kkt_compare") == 5
     assert out.count("if (alpha != 0) {") == 2 and out.count("if (alpha == 0) continue;") == 1
     monkeypatch.setattr(nmpc_mod, "_refactorize_from_change", lambda source: source)
     monkeypatch.setattr(nmpc_mod, "_skip_zero_work", lambda source: source)
     whole = RobustNMPC(with_solver(cfg, cache_dir=str(tmp_path / "whole")), design_n)
-    x = S0
-    for k in range(25):
-        a, b = partial.solve(x, t_s=0.1 * k), whole.solve(x, t_s=0.1 * k)
-        assert a.status == b.status == "solved" and a.iterations == b.iterations
-        np.testing.assert_array_equal(a.u, b.u)
-        np.testing.assert_array_equal(partial.backend.res["x"], whole.backend.res["x"])
-        x = b.x_pred[1]
+    assert_same_closed_loop(partial, whole, S0, atol=None)
 
 
 @pytest.mark.parametrize("horizon_s", [0.4, 1.0], ids=["N4", "N10"])
@@ -130,17 +109,9 @@ def test_dual_line_search_on_crossing_times_answers_as_the_generated_one(
     active-set changes and singular steps the solver searching on crossing times takes the
     same iterations to the same solution, to round-off (it moves the dual errors once, not
     once a segment)."""
-    seen: list[tuple[str, str]] = []
-    edit = nmpc_mod._dual_blocking_by_crossings
-
-    def spy(source: str) -> str:
-        out = edit(source)
-        seen.append((source, out))
-        return out
-
     cfg = dataclasses.replace(paper_config, horizon_s=horizon_s)
     design_n = design_mod.design(cfg, 1.0)
-    monkeypatch.setattr(nmpc_mod, "_dual_blocking_by_crossings", spy)
+    seen = spy_edit(monkeypatch, nmpc_mod, "_dual_blocking_by_crossings")
     with caplog.at_level(logging.WARNING):
         lines = RobustNMPC(with_solver(cfg, cache_dir=str(tmp_path / "lines")), design_n)
     assert len(seen) == 1 and not caplog.records
@@ -149,14 +120,7 @@ def test_dual_line_search_on_crossing_times_answers_as_the_generated_one(
     assert out.count("casadi_qrqp_rebase(") == 3 and nmpc_mod._QRQP_DUAL_BLOCKING not in out
     monkeypatch.setattr(nmpc_mod, "_dual_blocking_by_crossings", lambda source: source)
     segments = RobustNMPC(with_solver(cfg, cache_dir=str(tmp_path / "segments")), design_n)
-    x, iterations = S0, 0
-    for k in range(25):
-        a, b = lines.solve(x, t_s=0.1 * k), segments.solve(x, t_s=0.1 * k)
-        assert a.status == b.status == "solved" and a.iterations == b.iterations
-        np.testing.assert_allclose(lines.backend.res["x"], segments.backend.res["x"], atol=1e-10)
-        iterations += a.iterations
-        x = b.x_pred[1]
-    assert iterations > 50
+    assert assert_same_closed_loop(lines, segments, S0) > 50
 
 
 @pytest.mark.parametrize(

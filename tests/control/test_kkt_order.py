@@ -9,6 +9,7 @@ import logging
 import casadi as ca
 import numpy as np
 import pytest
+from source_edits import assert_same_closed_loop, spy_edit
 
 from companion.control import design as design_mod
 from companion.control import kkt_order
@@ -87,17 +88,9 @@ def test_generated_solver_in_stage_order_answers_as_in_casadis_order(
     """The edit lands on what this CasADi generates (all five arrays found, four replaced),
     and along a closed loop through active-set changes (N = 10) the solver factorizing in
     stage order takes the same iterations to the same solution, to round-off."""
-    seen: list[tuple[str, str]] = []
-    edit = nmpc_mod.stage_ordered_qr
-
-    def spy(source: str, keys: np.ndarray) -> str:
-        out = edit(source, keys)
-        seen.append((source, out))
-        return out
-
     cfg = dataclasses.replace(paper_config, horizon_s=1.0)
     design_n = design_mod.design(cfg, 1.0)
-    monkeypatch.setattr(nmpc_mod, "stage_ordered_qr", spy)
+    seen = spy_edit(monkeypatch, nmpc_mod, "stage_ordered_qr")
     with caplog.at_level(logging.WARNING):
         staged = RobustNMPC(with_solver(cfg, cache_dir=str(tmp_path / "stage")), design_n)
     assert len(seen) == 1 and not caplog.records
@@ -105,12 +98,7 @@ def test_generated_solver_in_stage_order_answers_as_in_casadis_order(
     assert out != source and len(out.splitlines()) != len(source.splitlines())
     monkeypatch.setattr(nmpc_mod, "stage_ordered_qr", lambda source, keys: source)
     amd = RobustNMPC(with_solver(cfg, cache_dir=str(tmp_path / "amd")), design_n)
-    x = S0
-    for k in range(25):
-        a, b = staged.solve(x, t_s=0.1 * k), amd.solve(x, t_s=0.1 * k)
-        assert a.status == b.status == "solved" and a.iterations == b.iterations
-        np.testing.assert_allclose(staged.backend.res["x"], amd.backend.res["x"], atol=1e-10)
-        x = b.x_pred[1]
+    assert_same_closed_loop(staged, amd, S0)
 
 
 def test_stage_order_leaves_unknown_source_alone(caplog) -> None:
