@@ -884,9 +884,10 @@ casadi_int casadi_qrqp_dual_blocking(struct casadi_qrqp_data* d) {
       m = p->inf;
       for (k=0; k<p->qp->nx; ++k) if (c[k] < m) m = c[k];
     }
-    if (m < tau_b) {
-      /* Blocked in this segment: the first error to block, the lowest index on a tie. */
-      tau1 = casadi_fmax(tau_k, m);
+    tau1 = casadi_fmax(tau_k, m);
+    if (m < tau_b && tau1 < d->tau) {
+      /* Blocked in this segment, short of the full step: the first error to block, the
+         lowest index on a tie. */
       for (k=0; k<p->qp->nx; ++k) {
         if (c[k] < tau_b && casadi_fmax(tau_k, c[k]) == tau1) break;
       }
