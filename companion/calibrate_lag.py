@@ -39,7 +39,7 @@ from pathlib import Path
 from typing import Any
 
 from companion.cli import parse_tool_args
-from companion.lag_plan import MAX_TILT_DEG
+from companion.lag_plan import MAX_TILT_DEG, THRUST_DOUBLETS
 from companion.schema import ProfileError
 
 MAX_STEPS = 10
@@ -62,7 +62,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--thrust-doublets",
         type=int,
-        default=2,
+        default=THRUST_DOUBLETS,
         help=f"thrust doublets, 1..{MAX_STEPS} (three fitted steps each)",
     )
     p.add_argument("-v", "--verbose", action="store_true")

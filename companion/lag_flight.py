@@ -30,6 +30,7 @@ from typing import Any
 from pymavlink.dialects.v20 import common as mavlink
 
 from companion.lag_plan import (
+    THRUST_DOUBLETS,
     Segment,
     altitude_correction,
     attitude_thrust,
@@ -126,7 +127,7 @@ class LagFlight:
         tilt_rad: float,
         steps: int,
         log_dir: Path | None = None,
-        doublets: int = 2,
+        doublets: int = THRUST_DOUBLETS,
     ) -> None:
         self.profile = profile
         cfg = with_instance(profile.link, instance)

@@ -29,6 +29,7 @@ RECENTRE_NEAR_M = 0.3
 RECENTRE_SLOW_M_S = 0.15
 RECENTRE_MIN_S = 1.0
 RECENTRE_MAX_S = 8.0
+THRUST_DOUBLETS = 2  # thrust doublets by default (three fitted steps each)
 
 
 @dataclass(frozen=True)
@@ -53,7 +54,11 @@ class Segment:
 
 
 def schedule(
-    tilt_rad: float, steps: int, hold_s: float, thrust_fraction: float, doublets: int = 2
+    tilt_rad: float,
+    steps: int,
+    hold_s: float,
+    thrust_fraction: float,
+    doublets: int = THRUST_DOUBLETS,
 ) -> list[Segment]:
     """The calibration, in order: a level settle; per axis (roll, then pitch) ``steps`` tilt
     excursions of alternating sign (level -> +-tilt -> level: two fitted steps each), back to
