@@ -40,6 +40,10 @@ CAPABILITIES = (
 )
 FLIGHT_SW_VERSION = (1 << 24) | (16 << 16) | (0 << 8) | 255  # "1.16.0 release", like PX4's encoding
 STATUSTEXT_LEN = 50
+# MAVLink deprecated PROTOCOL_VERSION in 2025 (PX4 and QGC are dropping it) and pymavlink 2.4.50
+# no longer defines it: answered where the installed dialect still has it, else denied like
+# any message this SITL does not build.
+PROTOCOL_VERSION_ID: int | None = getattr(mavlink, "MAVLINK_MSG_ID_PROTOCOL_VERSION", None)
 # SITL-only test hooks (documented in the README), so tests and the campaign can inject faults
 # over MAVLink like a GCS would send any command: hide the target from the camera; cut the
 # API link for a while.
@@ -177,7 +181,7 @@ class MavlinkEndpoint:
                 )
             )
             return True
-        if msg_id == mavlink.MAVLINK_MSG_ID_PROTOCOL_VERSION:
+        if PROTOCOL_VERSION_ID is not None and msg_id == PROTOCOL_VERSION_ID:
             mav.send(mav.protocol_version_encode(200, 100, 200, [0] * 8, [0] * 8))
             return True
         name = MSG_ID_TO_NAME.get(msg_id)

@@ -113,6 +113,24 @@ def test_request_message_and_unsupported_command(hover):
     assert client.command(mavlink.MAV_CMD_DO_SET_SERVO, 1, 1500) == mavlink.MAV_RESULT_UNSUPPORTED
 
 
+def test_request_message_answers_each_message_or_denies_it(hover):
+    """HOME_POSITION (what a takeoff to a height above home asks for) is ACKed and sent;
+    PROTOCOL_VERSION (id 300, deprecated in MAVLink, gone from pymavlink 2.4.50) is answered
+    only where the installed dialect still defines it, and a message the SITL does not build
+    is denied: every request gets its ACK."""
+    _, client = hover
+    home = mavlink.MAVLINK_MSG_ID_HOME_POSITION
+    assert client.command(mavlink.MAV_CMD_REQUEST_MESSAGE, home) == ACCEPTED
+    assert math.isfinite(client.recv("HOME_POSITION").altitude)
+    known = hasattr(mavlink, "MAVLINK_MSG_ID_PROTOCOL_VERSION")
+    want = ACCEPTED if known else mavlink.MAV_RESULT_DENIED
+    assert client.command(mavlink.MAV_CMD_REQUEST_MESSAGE, 300) == want
+    if known:
+        assert client.recv("PROTOCOL_VERSION").version >= 200
+    wind = mavlink.MAVLINK_MSG_ID_WIND_COV
+    assert client.command(mavlink.MAV_CMD_REQUEST_MESSAGE, wind) == mavlink.MAV_RESULT_DENIED
+
+
 def test_time_fields_are_simulation_time(hover):
     _, client = hover
     a = client.recv("ATTITUDE")
