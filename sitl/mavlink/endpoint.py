@@ -288,21 +288,19 @@ class MavlinkEndpoint:
             return
         cmd = Command.from_message(msg)
         if msg.target_component in (0, AUTOPILOT_COMPONENT):
-            if cmd.command == CMD_SITL_CUT_API_LINK:
-                self._api_cut_until = t + max(0.0, cmd.params[0])
-                self.statustext(
-                    mavlink.MAV_SEVERITY_NOTICE, f"SITL: API link cut for {cmd.params[0]:g} s"
-                )
-                result = ACCEPTED
-            else:
-                result = self.commands.execute(t, cmd, link)
             component = AUTOPILOT_COMPONENT
         elif msg.target_component == CAMERA_COMPONENT and self.camera is not None:
-            result = self._camera_command(link, cmd)
             component = CAMERA_COMPONENT
         else:
             self.dropped["other component"] += 1
             return
+        try:
+            result = self._execute(t, link, cmd, component)
+        except Exception as exc:  # a bug here must still answer: the client waits for an ACK
+            log.warning("command %d failed: %r", cmd.command, exc)
+            self.dropped[f"error in command {cmd.command}"] += 1
+            self._after_ack.clear()
+            result = mavlink.MAV_RESULT_FAILED
         mav = link.tx(component)
         mav.send(
             mav.command_ack_encode(
@@ -312,6 +310,17 @@ class MavlinkEndpoint:
         replies, self._after_ack[:] = list(self._after_ack), []
         for sender, reply in replies:
             sender.send(reply)
+
+    def _execute(self, t: float, link: UdpLink, cmd: Command, component: int) -> int:
+        if component == CAMERA_COMPONENT:
+            return self._camera_command(link, cmd)
+        if cmd.command == CMD_SITL_CUT_API_LINK:
+            self._api_cut_until = t + max(0.0, cmd.params[0])
+            self.statustext(
+                mavlink.MAV_SEVERITY_NOTICE, f"SITL: API link cut for {cmd.params[0]:g} s"
+            )
+            return ACCEPTED
+        return self.commands.execute(t, cmd, link)
 
     def _camera_command(self, link: UdpLink, cmd: Command) -> int:
         if cmd.command == CMD_SITL_HIDE_TARGET:
