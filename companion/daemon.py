@@ -71,6 +71,7 @@ POLL_S = 0.002  # wall-clock poll of the autopilot clock between ticks
 EXIT_JOIN_S = 1.0  # wait at exit for a worker's running call (a solve or a detection: ms)
 JERK_SAMPLES = 16  # attitude samples searched for the jerk baseline (>= 20 ms at 100 Hz)
 UNDECODABLE = "undecodable"  # frames-rejected key of a frame that was not a JPEG
+SOLVE_BUDGET = 0.9  # of delta (wall time at the autopilot clock's rate): a solve's hard limit
 
 
 def _offset_port(uri: str, n: int) -> str:
@@ -100,9 +101,11 @@ class Stats:
     rejected: dict[str, int] = dataclasses.field(default_factory=dict)
     solves: int = 0
     late_solves: int = 0
+    busy_ticks: int = 0  # ticks that found the worker still on an older solve
     prepared: int = 0  # preparations between frames that converged (next solve starts there)
     fallbacks: int = 0
     solve_ms: list[float] = dataclasses.field(default_factory=list)
+    late_solve_ms: list[float] = dataclasses.field(default_factory=list)  # finished late
     latency_ms: list[float] = dataclasses.field(default_factory=list)
     stage_ms: dict[str, list[float]] = dataclasses.field(
         default_factory=lambda: {name: [] for name in LATENCY_STAGES}
@@ -116,10 +119,13 @@ class Stats:
             "rejected": self.rejected,
             "solves": self.solves,
             "late_solves": self.late_solves,
+            "busy_ticks": self.busy_ticks,
             "prepared": self.prepared,
             "fallbacks": self.fallbacks,
             "solve_ms_median": round(_percentile(self.solve_ms, 50), 4),
             "solve_ms_p99": round(_percentile(self.solve_ms, 99), 4),
+            # Over every solve that finished, late ones included: what the budget bounds.
+            "solve_ms_max": round(max(self.solve_ms + self.late_solve_ms, default=math.nan), 4),
             "latency_ms_median": round(_percentile(self.latency_ms, 50), 3),
             "latency_ms_p99": round(_percentile(self.latency_ms, 99), 3),
             "latency_stages_ms": {
@@ -572,25 +578,36 @@ class Companion:
             self._solver_failures = self._solver_failures + 1 if result.used_fallback else 0
 
     async def _solve(self, x: np.ndarray, now_us: int) -> tuple[SolveResult | None, bool]:
-        """Solve in the worker; (result, late). A solve over its budget is late: the loop goes
-        on without it (its plan still warms the next solve); while it is still running no new
-        solve starts (None) and the caller flies the previous plan."""
+        """Solve in the worker; (result, late). A solve over the late threshold is late: the
+        loop goes on without it (its plan still warms the next solve, so under a starved CPU
+        the solves still converge). The NMPC ends every solve within SOLVE_BUDGET of the
+        sampling interval (no attempt starts after it, the solvers stop at it), so the
+        worker is free when the next tick comes; a tick that finds it still busy flies the
+        previous plan and counts a solver failure."""
         assert self.nmpc is not None
         if self._solving is not None and not self._solving.done():
             self.stats.late_solves += 1
+            self.stats.busy_ticks += 1
+            self._solver_failures += 1
             return None, True
         loop = asyncio.get_running_loop()
-        fut = loop.run_in_executor(self._solver_pool, self.nmpc.solve, x, now_us / 1e6)
-        self._solving = fut
         cfg = self.profile
         rate = max(self.link.clock.rate, 1e-3)  # autopilot s per local s
         budget = cfg.servo.late_fraction * cfg.control.delta_s / rate
+        limit = SOLVE_BUDGET * cfg.control.delta_s / rate
+        fut = loop.run_in_executor(self._solver_pool, self.nmpc.solve, x, now_us / 1e6, limit)
+        self._solving = fut
         try:
             async with asyncio.timeout(max(budget, 0.002)):
                 return await asyncio.shield(fut), False
         except TimeoutError:
             self.stats.late_solves += 1
+            fut.add_done_callback(self._count_late)
             return None, True
+
+    def _count_late(self, fut: asyncio.Future[SolveResult]) -> None:
+        if not fut.cancelled() and fut.exception() is None:
+            self.stats.late_solve_ms.append(fut.result().solve_time_s * 1e3)
 
     async def _follow_plan(self, u_pred: np.ndarray, t0_us: int) -> None:
         """Apply the plan's next inputs on time (t0 + k delta, autopilot clock) until a newer

@@ -105,6 +105,10 @@ class SolverConfig:
     (measured).
     ``options`` are passed to the CasADi plugin as they are (they override the tuned
     defaults).
+    ``time_limit_s``: the hard wall-time limit of a solve (s), every attempt included: no
+    attempt starts after it and IPOPT (the rescue, or the method) stops at it; the caller may
+    give a smaller one per solve (the companion gives 0.9 delta in wall time). The
+    SQP attempts are bounded by ``max_iter`` (and qpOASES by its CPU-time cap, this limit).
     """
 
     method: Literal["sqpmethod", "ipopt", "opti_ipopt"] = "sqpmethod"
@@ -125,6 +129,7 @@ class SolverConfig:
     cold_start: Literal["auto", "sqp", "ipopt"] = "auto"
     cache_dir: str = "~/.cache/ibvs-companion/jit"
     options: dict[str, Any] = field(default_factory=dict)
+    time_limit_s: float = field(default=0.09, metadata=positive())
 
     def __post_init__(self) -> None:
         if self.cold_start == "ipopt" and not self.ipopt_rescued:

@@ -461,6 +461,19 @@ def report(d: Design, control: ControlConfig) -> str:
         lines.append(
             f"  {k}  {k * control.delta_s:5.2f}  {r:7.4f} " + "".join(f"{v:8.4f}" for v in b)
         )
+    lines.append(
+        "  From a state outside X (or a velocity outside its bound) each solve bounds the"
+        " components outside,"
+    )
+    lines.append(
+        "  and the image moments their velocity moves, by where braking at 0.8 h_max takes"
+        " them instead:"
+    )
+    lines.append(
+        "  the problem stays feasible and the cost brings them in, but none of the guarantees"
+        " below hold"
+    )
+    lines.append("  until the state is inside X again (companion/control/envelope.py).")
     lines.append("")
     lines.append("Sufficient conditions (lhs <= rhs; slack = rhs - lhs)")
     lines.append(f"  {'cond':5} {'holds':6} {'lhs':>12} {'rhs':>12} {'slack':>12}  statement")

@@ -87,6 +87,16 @@ def generated_solver_library(
     return _compiled(name, cache_dir, write, flags)
 
 
+def compiled_c_library(name: str, source: str, cache_dir: str | Path) -> Path | None:
+    """Path of a shared library compiled from the C ``source``, or None (warned)."""
+
+    def write(path: str) -> list[str]:
+        Path(path).write_text(source)
+        return [path]
+
+    return _compiled(name, cache_dir, write)
+
+
 def _generate(functions: Sequence[ca.Function], path: str) -> None:
     gen = ca.CodeGenerator(path, {"with_header": False})
     for f in functions:

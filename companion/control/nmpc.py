@@ -46,7 +46,9 @@ import numpy as np
 from companion.control import staged
 from companion.control import visibility as vis
 from companion.control.config import ControlConfig, SolverConfig
+from companion.control.deadline import Deadline, deadline
 from companion.control.design import Design, design_inputs, fingerprint
+from companion.control.envelope import braking_bounds, outside
 from companion.control.jit import compiled_solver_library, generated_solver_library
 from companion.control.kkt_order import stage_ordered_qr
 from companion.control.model import NU, NX, X_REF, f_casadi, rk4
@@ -425,7 +427,14 @@ def _nlpsol_options(cfg: SolverConfig, structure: dict[str, Any]) -> tuple[str, 
         elif cfg.qpsol == "qpoases":
             # The shooting gaps as equalities, not as rows with lb = ub: median 0.84 -> 0.52 ms,
             # p99 3.1 -> 2.0 ms with the real-image rows at N = 4, same solutions (measured).
-            qp_opts |= {"printLevel": "none", "enableEqualities": True}
+            # CPUtime caps each QP (a cold start at N = 20 took 124 ms), a tenth of the
+            # solve's limit: the deadline is checked between SQP iterations, so one QP
+            # started just before it overruns it by that much at most.
+            qp_opts |= {
+                "printLevel": "none",
+                "enableEqualities": True,
+                "CPUtime": cfg.time_limit_s / 10,
+            }
         # The exact Hessian is indefinite (bilinear model), yet convexifying it lost: at N = 20
         # with qrqp or hpipm, convexify_strategy regularize, eigen-clip or eigen-reflect took 7
         # SQP iterations at the median instead of 2, or went to the backup (measured).
@@ -561,6 +570,9 @@ class _NlpsolBackend:
     def __init__(self, problem: _Problem, cfg: SolverConfig, name: str):
         plugin, opts = _nlpsol_options(cfg, problem.structure)
         self.label = f"{plugin}/{cfg.qpsol}" if plugin == "sqpmethod" else plugin
+        # Every iteration checks the solve's deadline (set before each call).
+        self.deadline: Deadline | None = deadline(cfg.cache_dir)
+        opts = opts | {"iteration_callback": self.deadline.function}
         with _quiet_stdout():
             solver = ca.nlpsol(name, plugin, problem.nlp, opts)
         self.compiled = False
@@ -1017,6 +1029,7 @@ class _GeneratedBackend:
         if lib is None:
             raise RuntimeError("the generated solver could not be compiled")
         self.solver = ca.external(name, str(lib))
+        self.deadline: Deadline | None = None  # generated C: bounded by its iterations
         self.tol = cfg.tol
         self.label = f"{plugin}/{cfg.qpsol}"
         self.compiled = True
@@ -1068,6 +1081,8 @@ class _OptiBackend:
         self._gfun = gfun
         self.compiled = False
         self.label = "opti/ipopt"
+        # The reference at IPOPT's defaults, for benchmarks: no limit of its own.
+        self.deadline: Deadline | None = None
 
     def run(self) -> tuple[bool, str, int]:
         self.opti.set_value(self.lbx, self.args["lbx"][self.box])
@@ -1237,6 +1252,14 @@ class RobustNMPC:
         self._mid_g, self._half_g = _box(self.problem.lbg, self.problem.ubg)
         self._scratch_w = np.empty_like(self._mid_w)
         self._scratch_g = np.empty_like(self._mid_g)
+        # The state bounds of a solve: the design's, or the braking envelope's from a state
+        # whose braking leaves them (:mod:`envelope`).
+        self._design_ub = self.problem.ubw[self._xi].copy()
+        self._x_max = design.bounds[0]
+        self._h_max = np.asarray(config.bounds.h_max, dtype=float)
+        self._relaxed = False
+        self._deadline = math.inf
+        self._fastest: dict[_Backend, float] = {}  # each backend's shortest run (s)
         self._have_warm = False
         self._t_prev: float | None = None  # time of the plan (the fallback flies it)
         self._t_warm: float | None = None  # time the warm start (_warm_src.res) is for
@@ -1272,6 +1295,8 @@ class RobustNMPC:
                 for key in SHIFTED.values():
                     spare.args[key][:] = self.backend.args[key]
                 spare.args["p"][:] = x
+                if spare.deadline is not None:
+                    spare.deadline.start(self.config.solver.time_limit_s)
                 spare.run()
         self.reset()
 
@@ -1463,17 +1488,47 @@ class RobustNMPC:
         tg -= self._half_g
         return bool(tw.max() <= BOUND_TOL and tg.max() <= GAP_TOL)
 
+    def _bound_states(self, x: np.ndarray) -> None:
+        """Bound x_1..x_N for a solve from ``x``: the design's tightened boxes, widened to the
+        braking envelope (:func:`envelope.braking_bounds`) for a start outside them, so that
+        it is solved from, not infeasible."""
+        c = self.config
+        if not outside(x, self._x_max).any():
+            if self._relaxed:
+                self._write_state_bounds(self._design_ub)
+                self._relaxed = False
+            return
+        b = braking_bounds(x, self.design.bounds, self.z_star, c.delta_s, self._h_max)
+        self._write_state_bounds(b[1:].ravel())
+        self._relaxed = True
+
+    def _write_state_bounds(self, ub: np.ndarray) -> None:
+        """|x_k| <= ``ub`` (x_1..x_N stacked) in every backend's arguments and in the box
+        :meth:`_usable` checks against."""
+        for backend in (self.backend, self.backup, self.rescue):
+            if backend is not None:
+                backend.args["ubx"][self._xi] = ub
+                backend.args["lbx"][self._xi] = -ub
+        self._mid_w[self._xi] = 0.0
+        self._half_w[self._xi] = ub
+
     def _terminal_value(self, x_n: np.ndarray) -> float:
         e = x_n - self.x_ref
         return float(e @ self._P @ e)
 
     # ---------------------------------------------------------------- the step
-    def solve(self, x: np.ndarray, t_s: float | None = None) -> SolveResult:
+    def solve(
+        self, x: np.ndarray, t_s: float | None = None, budget_s: float | None = None
+    ) -> SolveResult:
         """One step of Algorithm 1 from the measured state ``x`` (7,) at time ``t_s`` (s).
 
-        Never raises: on any failure the result carries the fallback input.
+        ``budget_s``: wall time (s) the solve may take, at most ``solver.time_limit_s`` (the
+        default): no attempt starts after it and IPOPT stops at it (an SQP attempt is bounded
+        by its iterations). Never raises: on any failure the result carries the fallback input.
         """
         t0 = time.perf_counter()
+        limit = self.config.solver.time_limit_s
+        self._deadline = t0 + (limit if budget_s is None else min(budget_s, limit))
         try:
             return self._solve(np.asarray(x, dtype=float).reshape(-1), t_s, t0)
         except Exception as exc:  # the control loop must keep going, whatever happened
@@ -1509,6 +1564,9 @@ class RobustNMPC:
             return False
         if self.config.dual_mode and value <= self._eps2:
             return False  # the next step is the local law's: nothing to solve
+        self._bound_states(x)
+        if self.backend.deadline is not None:
+            self.backend.deadline.start(self.config.solver.time_limit_s)
         src = self._warm_src
         saved = {key: src.res[key].copy() for key in SHIFTED}
         self._shift_warm_start(steps)
@@ -1581,6 +1639,7 @@ class RobustNMPC:
                 used_fallback=False,
                 t_s=t_s,
             )
+        self._bound_states(x)
         steps = self._steps_since(t_s, self._t_warm)
         warm = self._have_warm and 0 <= steps <= self.layout.n
         guess = self.backend.args
@@ -1605,7 +1664,15 @@ class RobustNMPC:
         backend = self.backend
         # A feasible but unconverged iterate (stalled SQP) is kept only if nothing converges.
         spare: tuple[np.ndarray, float, str, _Backend] | None = None
-        for backend, cold in plan:
+        for i, (backend, cold) in enumerate(plan):
+            # No attempt starts that could not end in time even as fast as it ever ran
+            # (IPOPT takes milliseconds before its first iteration checks the deadline).
+            left = self._deadline - time.perf_counter()
+            if i and left < self._fastest.get(backend, 0.0):
+                status_text = f"{status_text}; out of time after {i} attempt(s)"
+                break
+            if backend.deadline is not None:
+                backend.deadline.start(left)
             if cold:
                 self._cold_start(x)
             a = backend.args
@@ -1613,7 +1680,10 @@ class RobustNMPC:
                 for key in SHIFTED.values():
                     a[key][:] = guess[key]
             a["p"][:] = x
+            t_run = time.perf_counter()
             ok, status_text, more = backend.run()
+            took = time.perf_counter() - t_run
+            self._fastest[backend] = min(self._fastest.get(backend, took), took)
             iters += max(more, 0)
             # A converged SQP or IPOPT result meets the bounds and constraints to its own
             # tolerance (1e-8), tighter than _usable's; only the others need the check.

@@ -17,8 +17,11 @@ PROFILE = ROOT / "config" / "sitl.yaml"
 
 @pytest.fixture(scope="session")
 def profile() -> tuple[ControlConfig, float]:
+    """The SITL profile's control section, with a time limit no solve meets: these tests are
+    about what the solver finds, on a host that may be busy (test_solve_budget tests the
+    limit)."""
     control, desired = load_control_profile(PROFILE)
-    return control, desired.height_m
+    return with_solver(control, time_limit_s=10.0), desired.height_m
 
 
 @pytest.fixture(scope="session")

@@ -20,9 +20,9 @@ def test_compiled_library_is_cached(paper_config, design, tmp_path) -> None:
     cfg = with_solver(paper_config, cache_dir=str(tmp_path))
     a = RobustNMPC(cfg, design)
     libs = sorted(tmp_path.glob("*.so"))
-    # The solver and its per-stage oracle, its backup, the IPOPT rescue and the warm-start
-    # shift.
-    assert a.compiled and len(libs) == 5
+    # The solver and its per-stage oracle, its backup, the IPOPT rescue, the warm-start
+    # shift and the solvers' deadline.
+    assert a.compiled and len(libs) == 6
     mtimes = [p.stat().st_mtime_ns for p in libs]
     b = RobustNMPC(cfg, design)
     assert b.compiled and sorted(tmp_path.glob("*.so")) == libs

@@ -181,6 +181,8 @@ def test_a_late_start_near_the_edge_recovers_with_soft_rows_and_falls_back_with_
     assert slack[0] > 10  # the camera constraint was missed at first, and said so ...
     assert np.all(slack[10:] <= 1e-6)  # ... then met again
     # The boxes bind at the samples; between them the yaw rate turns the velocity by ~1e-5.
-    assert soft.max_x_excess <= 1e-4 and hard.max_x_excess > 0.1
+    # The hard rows' fallbacks leave the box (by 0.06; by 0.1 and more before the braking
+    # envelope flew the states outside it back in).
+    assert soft.max_x_excess <= 1e-4 and hard.max_x_excess > 0.01
     assert np.all(np.abs(soft.u) <= control.bounds.u_max + U_TOL)
     assert np.linalg.norm(soft.x[-1] - np.array([0, 0, 1, 0, 0, 0, 0])) < 0.05

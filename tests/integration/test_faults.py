@@ -212,3 +212,24 @@ def test_gcs_starts_a_waiting_companion_and_sees_its_status(tmp_path: Path):
     assert seen["ACK"] == {mavlink.MAV_RESULT_ACCEPTED}
     assert any(text.startswith("IBVS:") for text in seen["STATUSTEXT"]), seen
     assert {"s1", "s2", "s3", "s4", "xerr_P", "solve_ms"} <= seen["NAMED_VALUE_FLOAT"], seen
+
+
+def test_an_infeasible_problem_is_held_within_budget_then_handed_back(tmp_path: Path):
+    """The hard terminal constraint is infeasible from the paper's start (T = 0.4 s cannot
+    bring s3 from 3 to 1): every solve fails. Each must still return within its budget (0.9
+    of the sampling interval: 0.09 s of autopilot time, 45 ms of wall time at 2x), the
+    failures must hold the vehicle and, after t_abort_s, hand it back."""
+    profile = derived_profile(
+        tmp_path,
+        {"control.terminal.mode": "hard", "control.solver.jit": False, "supervisor.t_abort_s": 2.0},
+    )
+    res = fly(tmp_path / "flight", speed=SPEED, profile=profile, timeout_s=120)
+    assert not res.hung, res.notes
+    seq = states(res)
+    assert "solver_hold" in seq and "aborting" in seq, seq
+    assert seq.index("solver_hold") < seq.index("aborting")
+    assert res.companion_exit == 0, res.companion
+    # Unbounded, each of these solves takes 170-250 ms of wall time on a 2-core host; bounded,
+    # a budget and the iteration under way when it runs out (a few ms, more on a loaded host).
+    budget_ms = 0.9 * 0.1 / SPEED * 1e3
+    assert res.companion["solve_ms_max"] <= 2 * budget_ms, res.companion
