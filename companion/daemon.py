@@ -30,6 +30,7 @@ from companion.control import design as design_file
 from companion.control.nmpc import RobustNMPC, SolveResult
 from companion.control.setpoints import rz, thrust_per_mass
 from companion.desired import desired_features
+from companion.estimation.velocity_aid import VelocityAid
 from companion.flight_log import FlightLog
 from companion.link.config import with_instance
 from companion.link.errors import LinkError, ProfileMismatchError
@@ -172,6 +173,7 @@ class Companion:
         self._last_u = np.zeros(4)
         sv = profile.servo
         self._vertical = VerticalLag(sv.thrust_lag_s, sv.actuation_delay_s)
+        self._aid = VelocityAid(sv.velocity_aid, profile.desired.height_m)
         self._last_result: SolveResult | None = None
         self._solving: asyncio.Future[SolveResult] | None = None
         self._last_result_us = 0
@@ -271,6 +273,8 @@ class Companion:
             self._last_result = None
             self._last_u = np.zeros(4)
             self._vertical.reset()
+            if new == State.PRIMING:
+                self._aid.reset()  # a new engagement: the error is measured afresh
             if self._follower is not None:
                 self._follower.cancel()
                 self._follower = None
@@ -319,6 +323,7 @@ class Companion:
                 return
             if result.ok:
                 st.frames_valid += 1
+                self._aid_update(result)
                 self._feature = result
                 self._feature_marks = (received_us, self.link.autopilot_time_us())
                 self._new_feature = True
@@ -326,6 +331,20 @@ class Companion:
             else:
                 key = str(result.reason)
                 st.rejected[key] = st.rejected.get(key, 0) + 1
+
+    def _aid_update(self, feat: FeatureResult) -> None:
+        """The frame's moments against the autopilot's velocity (:class:`VelocityAid`)."""
+        assert feat.s is not None
+        try:
+            yaw = yaw_of(tuple(self.pipeline.history.at(feat.capture_time_us)))
+        except AttitudeLookupError:
+            return
+        self._aid.update(feat.capture_time_us, feat.s, yaw, self.link.state.velocity_samples)
+
+    def _velocity_ned(self) -> np.ndarray:
+        """The autopilot's newest velocity estimate less its measured error (m/s, NED)."""
+        assert self.link.state.velocity_ned is not None
+        return np.asarray(self.link.state.velocity_ned) - self._aid.error
 
     def _features(self, frame: Frame | WireFrame) -> FeatureResult:
         """Decode (if the source did not) and process one frame: in the vision worker."""
@@ -452,7 +471,8 @@ class Companion:
             self.link.set_setpoint(self._hold_setpoint())
             return
         yaw = yaw_of(st.attitude.q)
-        x_measured = state_vector(feat.s, st.velocity_ned, yaw)
+        error = self._aid.error
+        x_measured = state_vector(feat.s, self._velocity_ned(), yaw)
         x = x_measured.copy()
         cfg = self.profile
         if cfg.servo.predict_latency:
@@ -466,7 +486,7 @@ class Companion:
             mean = window_mean_velocity(st.velocity_samples, window_us) if window_us else None
             if mean is not None:
                 v_mean, back_s = mean
-                x[4:] = rz(yaw).T @ v_mean + a_now * back_s
+                x[4:] = rz(yaw).T @ (v_mean - error) + a_now * back_s
             tau = np.array([sv.attitude_lag_s, sv.attitude_lag_s, sv.thrust_lag_s])
             tau2 = np.array([sv.attitude_lag_t2_s2, sv.attitude_lag_t2_s2, 0.0])
             recent = itertools.islice(reversed(st.attitude_samples), JERK_SAMPLES)
@@ -572,7 +592,7 @@ class Companion:
         feat, st = self._feature, self.link.state
         if feat is None or feat.s is None or st.velocity_ned is None or st.attitude is None:
             return
-        x = state_vector(feat.s, st.velocity_ned, yaw_of(st.attitude.q))
+        x = state_vector(feat.s, self._velocity_ned(), yaw_of(st.attitude.q))
         result, _ = await self._solve(x, now_us)
         if result is not None:
             self._solver_failures = self._solver_failures + 1 if result.used_fallback else 0
@@ -625,7 +645,7 @@ class Companion:
             if st.attitude is None or st.velocity_ned is None or self._feature is None:
                 return
             yaw = yaw_of(st.attitude.q)
-            x = state_vector(self._feature.s, st.velocity_ned, yaw)
+            x = state_vector(self._feature.s, self._velocity_ned(), yaw)
             u = np.asarray(u_pred[k], dtype=float)
             self._apply_input(t0_us + int(k * delta_us), u)
             self.link.set_setpoint(self._setpoint(u, x, yaw))
@@ -639,6 +659,7 @@ class Companion:
         except AttitudeLookupError:
             yaw_then = yaw_now  # the frame outlived the history: its s as measured
         dp = displacement_ned(self.link.state.velocity_samples, feat.capture_time_us, now_us)
+        dp -= self._aid.error * max(now_us - feat.capture_time_us, 0) / 1e6
         return bridge_features(feat.s, dp, yaw_then, yaw_now, self.profile.desired.height_m)
 
     def _apply_input(self, t_us: int, u: np.ndarray) -> None:
@@ -647,11 +668,15 @@ class Companion:
         self._vertical.command(t_us, float(self._last_u[2]))
 
     def _setpoint(self, u: np.ndarray, x: np.ndarray, yaw: float) -> Setpoint:
-        """The link setpoint of input ``u`` in the profile's output mode; a velocity target is
-        capped at the NMPC's own velocity bound."""
+        """The link setpoint of input ``u`` in the profile's output mode, from ``x`` with the
+        true velocity; a velocity target is capped at the NMPC's own velocity bound and sent
+        in the autopilot's terms (its estimate's measured error added back)."""
         c = self.profile.control
         v_max = np.asarray(c.bounds.v_max, dtype=float)
-        return setpoint_for(u, x, yaw, c.output.mode, c.delta_s, c.output.hover_thrust, v_max)
+        error_v = rz(yaw).T @ self._aid.error
+        return setpoint_for(
+            u, x, yaw, c.output.mode, c.delta_s, c.output.hover_thrust, v_max, error_v
+        )
 
     def _plan_input(self, x: np.ndarray, now_us: int) -> np.ndarray:
         """The last plan's input acting now (:func:`plan_step`: the one its follower applied
@@ -710,6 +735,7 @@ class Companion:
             row["x"], row["y"], row["z"] = pos
         row["frames_received"] = self.stats.frames
         row["frames_valid"] = self.stats.frames_valid
+        row["verr_n"], row["verr_e"], row["verr_d"] = self._aid.error.tolist()
         self.flight_log.write(row)
 
     def _finish(self) -> None:

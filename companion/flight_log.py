@@ -5,7 +5,9 @@ Columns: ``t`` (s, autopilot time), ``state`` and ``action`` of the supervisor, 
 psidot rad/s; empty when not servoing), ``solve_ms``, ``status``, ``iterations``,
 ``in_terminal_set``, ``fallback``, ``late``, ``feature_age_s``, ``frame``, ``roll pitch yaw``
 (rad, attitude at the tick), ``x y z`` (m, NED, the autopilot's position estimate),
-``frames_received frames_valid`` (running counts), ``x_pred`` (the NMPC's predicted
+``frames_received frames_valid`` (running counts), ``verr_n verr_e verr_d`` (m/s, NED: the
+autopilot's velocity error as the frames measure it, taken off its estimates), ``x_pred`` (the
+NMPC's predicted
 trajectory, N+1 states "s1:s2:s3:s4:vx:vy:vz" joined by ";") and ``points`` (detected
 pixels of the frame used, "c:r;c:r...").
 """
@@ -49,6 +51,9 @@ COLUMNS = (
     "z",
     "frames_received",
     "frames_valid",
+    "verr_n",
+    "verr_e",
+    "verr_d",
     "x_pred",
     "points",
 )

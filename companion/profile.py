@@ -14,6 +14,7 @@ import yaml
 
 from companion.control.config import ControlConfig, load_control_profile
 from companion.desired import DesiredConfig
+from companion.estimation.velocity_aid import VelocityAidConfig
 from companion.link.config import LinkConfig, load_link_config
 from companion.schema import ProfileError, build, non_negative
 from companion.supervisor.config import SupervisorConfig
@@ -54,6 +55,8 @@ class ServoConfig:
     (:meth:`companion.control.nmpc.RobustNMPC.prepare`); the next solve starts from that
     solution and needs fewer iterations between frame and setpoint (same answer).
     ``status_rate_hz``: NAMED_VALUE_FLOAT / log rate to the GCS.
+    ``velocity_aid``: the autopilot's velocity error measured from the frames
+    (:mod:`companion.estimation.velocity_aid`), taken off every velocity the servo uses.
     """
 
     predict_latency: bool = True
@@ -65,6 +68,7 @@ class ServoConfig:
     late_fraction: float = field(default=0.5, metadata=non_negative())
     prepare_next_solve: bool = True
     status_rate_hz: float = field(default=2.0, metadata=non_negative())
+    velocity_aid: VelocityAidConfig = field(default_factory=VelocityAidConfig)
 
 
 @dataclass(frozen=True)

@@ -99,9 +99,14 @@ def velocity_target(
     v_v: np.ndarray,
     delta: float,
     v_max: np.ndarray | None = None,
+    v_error_v: np.ndarray | None = None,
 ) -> VelocityTarget:
     """Velocity form: ``v_d^v = v^v + f_v(v^v, h, psidot) delta`` sent as ``Rz(psi) v_d^v`` with
     feed-forward ``Rz(psi) h`` (NED).
+
+    ``v_error_v`` (m/s, V): the autopilot's own velocity error, when ``v_v`` is the true
+    velocity: the target is sent in the autopilot's terms, ``v_d + v_error`` (its loop closes on
+    its estimate), after the cap below, so the cap bounds the true velocity.
 
     With ``v_max`` (m/s, V, per axis) each axis of ``v_d^v`` is clipped to ``+-v_max`` and, on a
     clipped axis, a feed-forward pushing further out is dropped: the autopilot's velocity loop
@@ -118,6 +123,8 @@ def velocity_target(
         clipped = np.abs(v_d) > lim
         v_d = np.clip(v_d, -lim, lim)
         ff[clipped & (np.sign(ff) == np.sign(v_d))] = 0.0
+    if v_error_v is not None:
+        v_d = v_d + np.asarray(v_error_v, dtype=float)
     R = rz(psi)
     return VelocityTarget(v_ned=R @ v_d, accel_ned=R @ ff, yaw_rate=float(psidot))
 
