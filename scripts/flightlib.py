@@ -27,7 +27,8 @@ sys.path.insert(0, str(ROOT))
 from sitl.judge import Verdict, judge  # noqa: E402
 
 PROFILE = ROOT / "config" / "sitl.yaml"
-BASE_PORTS = (14580, 14540, 18570, 5600, 5700)
+# API, companion, GCS, frames, MPEG-TS, the display link and where it sends (`sitl camera`).
+BASE_PORTS = (14580, 14540, 18570, 5600, 5700, 19450, 19410)
 PAPER_TARGET = [(0.25, 0.2, 0.0), (-0.25, 0.2, 0.0), (-0.25, -0.2, 0.0), (0.25, -0.2, 0.0)]
 
 

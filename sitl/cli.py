@@ -1,5 +1,8 @@
 """``sitl`` command line: run the simulated vehicle until interrupted (or for --duration).
 
+``sitl camera ...`` is a second command: the SITL's camera for another simulator
+(:mod:`sitl.follow.cli`, docs/camera-follow.md).
+
 Exit codes: 0 after a clean stop (SIGINT/SIGTERM or --duration), 2 for a bad profile or option,
 1 when the vehicle cannot start (a port already in use, a camera stream that cannot open).
 """
@@ -62,7 +65,11 @@ def apply_overrides(doc: dict[str, Any], overrides: list[str]) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="sitl", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(
+        prog="sitl",
+        description=__doc__.splitlines()[0],
+        epilog="sitl camera --help: the SITL's camera following another simulator's truth",
+    )
     p.add_argument("--profile", required=True, type=Path, help="YAML profile with a sitl: section")
     p.add_argument("--scenario", default="ground", help="initial condition from the profile")
     p.add_argument(
@@ -103,6 +110,11 @@ def load_config(path: Path, overrides: list[str]) -> SitlConfig:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["camera"]:
+        from sitl.follow.cli import main as camera_main
+
+        return camera_main(argv[1:])
     args = build_parser().parse_args(argv)
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,
@@ -165,6 +177,12 @@ def main(argv: list[str] | None = None) -> int:
         "frames": (
             f"udp {cfg.camera.frame_host}:{cfg.camera.frame_port + args.instance}"
             if opts.camera
+            else None
+        ),
+        "display": (
+            f"udp {sim.endpoint.display.local_port} -> "
+            f"{sim.endpoint.display.remote[0]}:{sim.endpoint.display.remote[1]}"
+            if sim.endpoint.display is not None
             else None
         ),
         "signing": key is not None,

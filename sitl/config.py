@@ -15,6 +15,11 @@ import yaml
 from sitl.schema import ProfileError, build, check, non_negative, positive
 
 
+def _is_host_port(text: str) -> bool:
+    host, sep, port = text.rpartition(":")
+    return bool(sep and host and port.isdigit() and 0 < int(port) < 65536)
+
+
 @dataclass(frozen=True)
 class VehicleConfig:
     """Rigid-body quadrotor of SPEC.md eq. (1) with four rotors in X configuration."""
@@ -195,6 +200,16 @@ class MavlinkConfig:
             "HOME_POSITION": 0.5,
             "SIM_STATE": 10.0,
         }
+    )
+    # A display link as PX4 SIH has one: HIL_STATE_QUATERNION of the truth, from UDP
+    # display_local_port + N to display_remote (its port + N), for `sitl camera`
+    # (docs/camera-follow.md) or any viewer. 0 Hz: no display link (and no port bound).
+    display_rate_hz: float = field(default=25.0, metadata=non_negative())
+    display_local_port: int = field(
+        default=19450, metadata=check(lambda v: 0 < v < 65536, "must be a port")
+    )
+    display_remote: str = field(
+        default="127.0.0.1:19410", metadata=check(_is_host_port, "must be HOST:PORT")
     )
     home_lat_deg: float = 47.397742
     home_lon_deg: float = 8.545594

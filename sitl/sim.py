@@ -20,7 +20,7 @@ import numpy as np
 from sitl.autopilot.personality import personality
 from sitl.autopilot.quat import euler_of
 from sitl.camera.info import camera_facts
-from sitl.camera.pinhole import intrinsics, project_points
+from sitl.camera.pinhole import min_edge_px, project_points
 from sitl.camera.render import CameraRenderer
 from sitl.camera.stream import FrameStreamer, MpegTsStreamer
 from sitl.config import SitlConfig
@@ -87,7 +87,6 @@ class Simulation:
 
         cam_cfg = cfg.camera
         self._target_points = np.array(cfg.target.points_m, dtype=float)
-        _, _, _, self._img_w, self._img_h = intrinsics(cam_cfg)
         self.renderer: CameraRenderer | None = None
         self.streamer: FrameStreamer | None = None
         self.mpegts: MpegTsStreamer | None = None
@@ -178,18 +177,7 @@ class Simulation:
         px, depth = project_points(
             self._target_points, v.position_ned, v.quaternion, self.cfg.camera
         )
-        edge = np.minimum.reduce(
-            [
-                px[:, 0] + 0.5,
-                self._img_w - 0.5 - px[:, 0],
-                px[:, 1] + 0.5,
-                self._img_h - 0.5 - px[:, 1],
-            ]
-        )
-        edge = np.where(depth > 0, edge, -np.inf)
-        min_edge = float(edge.min())
-        if not math.isfinite(min_edge):
-            min_edge = -1e9  # a point behind the camera
+        min_edge = min_edge_px(px, depth, self.cfg.camera)
         ap = self.autopilot
         self.truth.write(
             t,

@@ -18,7 +18,17 @@ from dataclasses import dataclass, field
 
 from flightlib import PROFILE, ROOT, free_instance, terminate
 
-__all__ = ["PROFILE", "ROOT", "SitlProcess", "free_instance", "running_sitl", "start_sitl"]
+__all__ = [
+    "PROFILE",
+    "ROOT",
+    "FollowerProcess",
+    "SitlProcess",
+    "free_instance",
+    "json_event",
+    "running_sitl",
+    "start_camera_follower",
+    "start_sitl",
+]
 
 
 @dataclass
@@ -45,12 +55,74 @@ class SitlProcess:
         """SIGTERM, wait, return the ``stopped`` summary line (or None if it had to be killed)."""
         if not terminate(self.proc, timeout):
             return None
-        for line in reversed(self.lines):
-            with contextlib.suppress(ValueError):
-                doc = json.loads(line)
-                if doc.get("event") == "stopped":
-                    return doc
-        return None
+        return json_event(self.lines, "stopped")
+
+
+@dataclass
+class FollowerProcess:
+    """A running ``sitl camera`` (stdout and stderr merged into ``lines``)."""
+
+    proc: subprocess.Popen[str]
+    ready: dict
+    lines: list[str] = field(default_factory=list)
+
+    def stop(self, timeout: float = 10.0) -> dict | None:
+        """SIGTERM, wait, return the ``stopped`` summary line (or None if it had to be killed)."""
+        if not terminate(self.proc, timeout):
+            return None
+        return json_event(self.lines, "stopped")
+
+    def saw(self, text: str) -> bool:
+        return any(text in line for line in self.lines)
+
+
+def json_event(lines: list[str], event: str) -> dict | None:
+    """The last JSON line of ``event`` in ``lines``."""
+    for line in reversed(lines):
+        with contextlib.suppress(ValueError):
+            doc = json.loads(line)
+            if isinstance(doc, dict) and doc.get("event") == event:
+                return doc
+    return None
+
+
+def _launch(
+    cmd: list[str], timeout: float, what: str
+) -> tuple[subprocess.Popen[str], dict, list[str]]:
+    """Start ``cmd`` in the repository, collect its output, wait for its ``ready`` line."""
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen(
+        cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env
+    )
+    lines: list[str] = []
+    got_ready = threading.Event()
+    ready: dict = {}
+
+    def pump() -> None:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            lines.append(line.rstrip("\n"))
+            if not got_ready.is_set() and line.startswith("{"):
+                with contextlib.suppress(ValueError):
+                    doc = json.loads(line)
+                    if doc.get("event") == "ready":
+                        ready.update(doc)
+                        got_ready.set()
+
+    threading.Thread(target=pump, daemon=True).start()
+    deadline = time.monotonic() + timeout
+    while not got_ready.wait(0.05):
+        if proc.poll() is not None or time.monotonic() > deadline:
+            proc.kill()
+            raise RuntimeError(f"{what} did not start:\n" + "\n".join(lines[-30:]))
+    return proc, ready, lines
+
+
+def start_camera_follower(*args: str, timeout: float = 60.0) -> FollowerProcess:
+    """Run ``python -m sitl camera --profile config/sitl.yaml ...`` and wait for its ready line."""
+    cmd = [sys.executable, "-m", "sitl", "camera", "--profile", str(PROFILE), *args]
+    proc, ready, lines = _launch(cmd, timeout, "sitl camera")
+    return FollowerProcess(proc, ready, lines)
 
 
 def start_sitl(
@@ -76,31 +148,7 @@ def start_sitl(
         str(n),
         *args,
     ]
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    proc = subprocess.Popen(
-        cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env
-    )
-    lines: list[str] = []
-    got_ready = threading.Event()
-    ready: dict = {}
-
-    def pump() -> None:
-        assert proc.stdout is not None
-        for line in proc.stdout:
-            lines.append(line.rstrip("\n"))
-            if not got_ready.is_set() and line.startswith("{"):
-                with contextlib.suppress(ValueError):
-                    doc = json.loads(line)
-                    if doc.get("event") == "ready":
-                        ready.update(doc)
-                        got_ready.set()
-
-    threading.Thread(target=pump, daemon=True).start()
-    deadline = time.monotonic() + timeout
-    while not got_ready.wait(0.05):
-        if proc.poll() is not None or time.monotonic() > deadline:
-            proc.kill()
-            raise RuntimeError("SITL did not start:\n" + "\n".join(lines[-30:]))
+    proc, ready, lines = _launch(cmd, timeout, "SITL")
     return SitlProcess(proc, n, ready, lines)
 
 

@@ -9,6 +9,7 @@ coordinates, so the image spans ``[-0.5, W - 0.5] x [-0.5, H - 0.5]``.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -117,3 +118,22 @@ def inside_image(pixels: np.ndarray, depth: np.ndarray, cam: CameraConfig) -> np
             & (pixels[:, 1] >= -0.5)
             & (pixels[:, 1] < height - 0.5)
         )
+
+
+def min_edge_px(pixels: np.ndarray, depth: np.ndarray, cam: CameraConfig) -> float:
+    """Smallest distance (binned px) of a projected point to the image border: negative when a
+    point is outside the image, -1e9 when one is behind the camera (the truth log's
+    ``min_edge_px``; ``pixels``, ``depth`` as :func:`project_points` returns them)."""
+    _, _, _, width, height = intrinsics(cam)
+    with np.errstate(invalid="ignore"):
+        edge = np.minimum.reduce(
+            [
+                pixels[:, 0] + 0.5,
+                width - 0.5 - pixels[:, 0],
+                pixels[:, 1] + 0.5,
+                height - 0.5 - pixels[:, 1],
+            ]
+        )
+    edge = np.where(depth > MIN_DEPTH_M, edge, -np.inf)
+    value = float(edge.min())
+    return value if math.isfinite(value) else -1e9

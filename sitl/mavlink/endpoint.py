@@ -1,4 +1,5 @@
-"""The vehicle's MAVLink face: two UDP links (API and GCS), the autopilot and camera components.
+"""The vehicle's MAVLink face: two UDP links (API and GCS), the autopilot and camera components,
+and PX4 SIH's send-only display link (HIL_STATE_QUATERNION of the truth).
 
 ``poll(t)`` handles everything that arrived (commands, setpoints, parameters, time sync) and
 ``publish(t)`` sends the streams that are due. Bad input never raises: it is counted per link
@@ -109,9 +110,27 @@ class MavlinkEndpoint:
             self.links[0]: StreamScheduler(cfg.rates_hz),
             self.links[1]: StreamScheduler(cfg.gcs_rates_hz),
         }
+        # The display link only sends (PX4 SIH's carries nothing else), so it is neither polled
+        # nor a forwarding target: it is not one of ``links``.
+        self.display: UdpLink | None = None
+        if cfg.display_rate_hz > 0:
+            host, port = parse_host_port(cfg.display_remote)
+            try:
+                self.display = UdpLink(
+                    "display", cfg.display_local_port + instance, (host, port + instance),
+                    self.system_id,
+                )  # fmt: skip
+            except OSError:
+                self.close()
+                raise
+            self._streams[self.display] = StreamScheduler(
+                {"HIL_STATE_QUATERNION": cfg.display_rate_hz}
+            )
         if signing_key is not None:
             for link_id, link in enumerate(self.links):
                 link.enable_signing(signing_key, link_id)
+            if self.display is not None:
+                self.display.enable_signing(signing_key, len(self.links))
         self.commands = AutopilotCommands(world.autopilot, cfg.home_alt_m, self)
         self.dropped: Counter[str] = Counter()
         self._forward = cfg.forward
@@ -396,6 +415,8 @@ class MavlinkEndpoint:
     def close(self) -> None:
         for link in self.links:
             link.close()
+        if getattr(self, "display", None) is not None:
+            self.display.close()
 
 
 class _Deferred:

@@ -2,7 +2,8 @@
 
 Every time field is simulation time since boot (``time_boot_ms``, ``time_usec``), so a client
 never sees the speed-up. Attitude, rates, position and velocity are the autopilot's estimate
-(truth plus the profile's sensor noise); only SIM_STATE carries the truth.
+(truth plus the profile's sensor noise); only SIM_STATE and HIL_STATE_QUATERNION (the display
+link's, as PX4 SIH sends it) carry the truth.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from sitl.autopilot.quat import euler_of
 
 EARTH_RADIUS_M = 6_378_137.0
+G_M_S2 = 9.80665  # standard gravity: HIL_STATE_QUATERNION's accelerations are in mG
 NAN = float("nan")
 UNIX_EPOCH_AT_BOOT_US = 1_767_225_600_000_000  # 2026-01-01T00:00:00Z: SYSTEM_TIME's wall clock
 
@@ -258,7 +260,42 @@ def build_position_target_local_ned(mav: mavlink.MAVLink, w: WorldView) -> mavli
     )
 
 
+def _int16(value: float) -> int:
+    return max(-32768, min(32767, round(value)))
+
+
+def build_hil_state_quaternion(mav: mavlink.MAVLink, w: WorldView) -> mavlink.MAVLink_message:
+    """The truth in PX4 SIH's display-link encoding: q body -> NED, rates rad/s FRD, lat/lon
+    degE7, alt mm AMSL, velocity cm/s NED, airspeed cm/s (no wind: the ground speed),
+    specific force mG FRD. Rounded, not truncated: degE7 is 11 mm of latitude, so a
+    receiver is within 5.6 mm (north) and 3.8 mm (east, at 47 deg) of the truth."""
+    v = w.vehicle
+    lat, lon, alt = ned_to_geodetic(w.home, v.position_ned)
+    vn, ve, vd = v.velocity_ned
+    speed_cm_s = min(65535, round(100.0 * math.sqrt(vn * vn + ve * ve + vd * vd)))
+    ax, ay, az = (_int16(a / G_M_S2 * 1000.0) for a in v.specific_force_frd)
+    return mav.hil_state_quaternion_encode(
+        _us(w.t),
+        [float(c) for c in v.quaternion],
+        *v.rates_frd,
+        round(lat * 1e7),
+        round(lon * 1e7),
+        round(alt * 1000.0),
+        _int16(vn * 100.0),
+        _int16(ve * 100.0),
+        _int16(vd * 100.0),
+        speed_cm_s,
+        speed_cm_s,
+        ax,
+        ay,
+        az,
+    )
+
+
 def build_sim_state(mav: mavlink.MAVLink, w: WorldView) -> mavlink.MAVLink_message:
+    """The truth as MAVLink defines SIM_STATE: lat/lon in degrees (float32: 0.4 m steps at 47
+    deg) and, exactly, degE7 in lat_int/lon_int (rounded); alt m AMSL, velocity m/s NED.
+    ArduPilot's SITL fills the float lat/lon with degE7 instead (docs/camera-follow.md)."""
     v = w.vehicle
     roll, pitch, yaw = euler_of(v.quaternion)
     lat, lon, alt = ned_to_geodetic(w.home, v.position_ned)
@@ -275,8 +312,8 @@ def build_sim_state(mav: mavlink.MAVLink, w: WorldView) -> mavlink.MAVLink_messa
         0.0,
         0.0,
         *v.velocity_ned,
-        int(lat * 1e7),
-        int(lon * 1e7),
+        round(lat * 1e7),
+        round(lon * 1e7),
     )
 
 
@@ -299,6 +336,7 @@ BUILDERS: dict[str, Builder] = {
     "ATTITUDE_TARGET": build_attitude_target,
     "POSITION_TARGET_LOCAL_NED": build_position_target_local_ned,
     "SIM_STATE": build_sim_state,
+    "HIL_STATE_QUATERNION": build_hil_state_quaternion,
 }
 
 MSG_ID_TO_NAME: dict[int, str] = {
