@@ -118,6 +118,7 @@ class FlightResult:
     sitl: dict[str, Any] | None
     verdict: Verdict | None
     notes: list[str] = field(default_factory=list)
+    camera: dict[str, Any] | None = None  # `sitl camera`'s stopped line, when it was the camera
 
 
 def transition_time(summary: dict[str, Any] | None, state: str, last: bool = False) -> float | None:
@@ -215,25 +216,44 @@ def fly(
     instance: int | None = None,
     echo: bool = False,
     during: Any = None,
+    camera_follow: tuple[str, ...] | None = None,
 ) -> FlightResult:
     """Run one flight to the companion's exit (or ``timeout_s`` wall seconds) and judge it.
 
     ``during(ctl: FlightControl)`` may act mid-flight (inject faults, restart the companion);
     it runs in this thread once both processes are up. The flight is judged on the last
     companion's logs.
+
+    ``camera_follow``: the SITL runs ``--no-camera`` (its truth log in ``truth_sitl.csv``) and
+    ``sitl camera ... --instance N`` with these arguments is the companion's camera; the flight
+    is judged on ITS truth log (``truth.csv``), as a flight against another simulator is.
     """
     out_dir.mkdir(parents=True, exist_ok=True)
     n = free_instance() if instance is None else instance
     truth = out_dir / "truth.csv"
+    sitl_truth = truth if camera_follow is None else out_dir / "truth_sitl.csv"
+    extra = () if camera_follow is None else ("--no-camera",)
     sitl_cmd = [
         sys.executable, "-m", "sitl", "--profile", str(profile), "--scenario", scenario,
-        "--speed", str(speed), "--instance", str(n), "--truth-log", str(truth), *sitl_args,
+        "--speed", str(speed), "--instance", str(n), "--truth-log", str(sitl_truth), *sitl_args,
+        *extra,
     ]  # fmt: skip
     sitl = _Proc("sitl", sitl_cmd, out_dir / "sitl.out", echo)
     notes: list[str] = []
     if not sitl.ready.wait(30):
         sitl.stop()
         raise RuntimeError("SITL did not start:\n" + "\n".join(sitl.lines[-20:]))
+    camera = None
+    if camera_follow is not None:
+        camera_cmd = [
+            sys.executable, "-m", "sitl", "camera", "--profile", str(profile),
+            "--instance", str(n), "--truth-log", str(truth), *camera_follow,
+        ]  # fmt: skip
+        camera = _Proc("camera", camera_cmd, out_dir / "camera.out", echo)
+        if not camera.ready.wait(60):
+            camera.stop()
+            sitl.stop()
+            raise RuntimeError("sitl camera did not start:\n" + "\n".join(camera.lines[-20:]))
     ctl = FlightControl(out_dir, profile, n, sitl, echo, companion_args)
     ctl.start_companion()
     hung = False
@@ -253,6 +273,8 @@ def fly(
         comp_exit = ctl.companion.stop() if ctl.companion is not None else None
         ctl.close()
         time.sleep(0.2)
+        if camera is not None:
+            camera.stop()
         sitl.stop()
     comp = ctl.companion
     summary = comp.json_event("companion_done") if comp is not None else None
@@ -263,7 +285,10 @@ def fly(
         end = transition_time(summary, "finishing") or transition_time(summary, "done", last=True)
         conv = transition_time(summary, "converged")
         verdict = judge(truth, ctl.log_dir / "flight.csv", (start, end), conv, PAPER_TARGET)
-    return FlightResult(out_dir, comp_exit, hung, summary, sitl_summary, verdict, notes)
+    camera_summary = camera.json_event("stopped") if camera is not None else None
+    return FlightResult(
+        out_dir, comp_exit, hung, summary, sitl_summary, verdict, notes, camera_summary
+    )
 
 
 def derived_profile(out_dir: Path, changes: dict[str, Any], base: Path = PROFILE) -> Path:

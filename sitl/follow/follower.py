@@ -107,6 +107,7 @@ class CameraFollower:
         self._frames: collections.deque[tuple[float, int]] = collections.deque(maxlen=8)
         self._stop = False
         self._started = time.monotonic()
+        self._cpu0 = time.process_time()
         self._last_truth_rx: float | None = None
         self._lost = False
         self._waiting_warned = False
@@ -318,6 +319,9 @@ class CameraFollower:
             # Local ms from that sample's arrival to the frame handed to the socket.
             "sample_to_frame_ms": percentiles(self.sample_to_frame_ms),
             "links": {link.name: dataclasses.asdict(link.stats) for link in self.links},
+            # The whole process since start: parsing, rendering, streaming, logging.
+            "cpu_s": round(time.process_time() - self._cpu0, 3),
+            "wall_s": round(time.monotonic() - self._started, 3),
         }
 
     def close(self) -> None:

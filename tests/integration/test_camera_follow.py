@@ -20,7 +20,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from flightlib import PROFILE
+from flightcheck import assert_converged_safely
+from flightlib import PAPER_TARGET, PROFILE, fly
 from mavclient import PX4_AUTO_LOITER, PX4_OFFBOARD, MavClient, gcs_connection
 from pymavlink.dialects.v20 import common as mavlink
 from sitl_process import (
@@ -34,6 +35,7 @@ from sitl_process import (
 from sitl.camera.pinhole import inside_image, intrinsics, project_points
 from sitl.camera.protocol import Frame, FrameAssembler
 from sitl.config import load_sitl_config
+from sitl.judge import judge
 from sitl.truthlog import read_truth_log
 
 pytestmark = pytest.mark.integration
@@ -354,3 +356,30 @@ def test_python_m_sitl_camera_reports_a_bad_url(tmp_path: Path) -> None:
     assert out.returncode == 2
     assert "--follow" in out.stderr and "tcp://127.0.0.1:5760" in out.stderr
     assert json_event(out.stdout.splitlines(), "ready") is None
+
+
+@pytest.mark.slow
+def test_companion_converges_with_the_follower_as_its_camera(tmp_path: Path) -> None:
+    """The paper scenario: `companion run` flies the SITL (no camera of its own) on the frames
+    of `sitl camera` following the display link, judged on the follower's truth log, as a
+    flight against PX4 SIH would be; the SITL's own truth log agrees with the verdict."""
+    res = fly(
+        tmp_path,
+        speed=SPEED,
+        timeout_s=150,
+        camera_follow=("--follow", "udpin://127.0.0.1:19410", "--source", "px4_sih",
+                       "--origin", "47.397742,8.545594,0"),
+    )  # fmt: skip
+    assert res.companion_exit == 0, res.notes
+    assert_converged_safely(res)
+    cam = res.camera
+    assert cam is not None and cam["truth_lost"] == 0 and cam["frames_sent"] >= 50, cam
+    # The same flight judged on the SITL's own truth: the same pose to the degE7 steps.
+    v = res.verdict
+    assert v is not None
+    ref = judge(
+        tmp_path / "truth_sitl.csv", tmp_path / "flight.csv",
+        (v.servo_start_s, v.servo_end_s), v.t_converge_s, PAPER_TARGET,
+    )  # fmt: skip
+    assert abs(ref.final_pose_error_m - v.final_pose_error_m) < 0.01
+    assert abs(ref.min_edge_px - v.min_edge_px) < 2.0
