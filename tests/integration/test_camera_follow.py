@@ -198,7 +198,8 @@ def test_followers_reproduce_the_sitls_truth_and_camera(tmp_path: Path) -> None:
     followers: list[FollowerProcess] = []
     try:
         with running_sitl(
-            "--no-camera", "--truth-log", str(sitl_csv),
+            # A truth row per physics step: the display link's ticks are rows, not interpolated.
+            "--no-camera", "--truth-log", str(sitl_csv), "--truth-rate", "250",
             "--set", f"mavlink.gcs_remote=127.0.0.1:{status_port}",
             speed=SPEED, instance=n,
         ) as sitl:  # fmt: skip
@@ -251,13 +252,13 @@ def test_followers_reproduce_the_sitls_truth_and_camera(tmp_path: Path) -> None:
 
     # (a) the truth: position within the degE7 / mm steps plus the stamp's resolution (1 us
     # for HIL_STATE_QUATERNION, 1 ms of ATTITUDE.time_boot_ms for SIM_STATE) at the speed
-    # flown; velocity within HIL_STATE_QUATERNION's cm/s steps (plus the reference's
-    # interpolation where a display tick slipped a physics step off the truth log's grid).
+    # flown; velocity within HIL_STATE_QUATERNION's cm/s steps (plus the stamp at the
+    # largest acceleration).
     ref = read_truth_log(sitl_csv)
     speed = {c: float(np.abs(ref[c]).max()) for c in ("vx", "vy", "vz")}
     accel = max(float(np.abs(np.diff(ref[c]) / np.diff(ref["t"])).max()) for c in speed)
     for csv, stamp_s, step in ((hil_csv, 1e-6, 0.005), (sim_csv, 1e-3, 0.0)):
-        vel_tol = step + stamp_s * accel + 0.003
+        vel_tol = step + stamp_s * accel + 0.001
         err = truth_errors(csv, sitl_csv)
         assert err["x"] < HALF_STEP_N + stamp_s * speed["vx"] + 5e-4, (csv.name, err)
         assert err["y"] < HALF_STEP_E + stamp_s * speed["vy"] + 5e-4, (csv.name, err)
