@@ -124,9 +124,10 @@ def send_rc(sock: socket.socket, pwm: tuple[int, ...] = RC_CENTRE) -> None:
 
 
 def in_private_netns() -> bool:
-    """True when this process's network namespace has only loopback (as `unshare -n` makes)."""
+    """True when this process's network namespace has only loopback (as `unshare -n` makes;
+    /proc/net/dev is the calling process's namespace's, /sys/class/net the mount's)."""
     try:
-        names = os.listdir("/sys/class/net")
+        lines = Path("/proc/net/dev").read_text().splitlines()[2:]
     except OSError:
         return False
-    return names == ["lo"]
+    return [line.split(":")[0].strip() for line in lines] == ["lo"]

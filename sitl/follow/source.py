@@ -1,9 +1,13 @@
 """Which messages of a link are the truth, how they are stamped, and what must be asked for.
 
-- ``px4_sih``: HIL_STATE_QUATERNION, stamped by its own ``time_usec`` (PX4's boot time). PX4
-  SIH streams it unasked (25 Hz on its display link), so nothing is requested.
+- ``px4_sih``: HIL_STATE_QUATERNION, stamped by its own ``time_usec`` (PX4's boot time) where
+  it carries one. PX4 (v1.14-1.16) sends it with ``time_usec`` 0: then, as SIM_STATE below,
+  by the newest clock on the same link, there HIL_ACTUATOR_CONTROLS' ``time_usec`` (its boot
+  time, about 125 Hz, sent from the same loop). PX4 SIH streams both unasked on its display
+  link, so nothing is requested.
 - ``sim_state``: SIM_STATE, which has no time field. Each one is stamped with the
-  ``time_boot_ms`` of the newest message that carries one (ATTITUDE, SYSTEM_TIME, ...) from the
+  ``time_boot_ms`` (or boot ``time_usec``) of the newest message that carries one (ATTITUDE,
+  SYSTEM_TIME, ...) from the
   same system and component on the same link. Why: an autopilot sends its streams from its
   main loop in order, so that message left in the same loop iteration as the SIM_STATE or in
   an earlier one; the stamp is exact when both go out in one iteration with the clock first,
@@ -33,6 +37,8 @@ log = logging.getLogger("sitl.camera")
 
 SourceName = Literal["px4_sih", "sim_state"]
 SOURCES: tuple[str, ...] = ("px4_sih", "sim_state")
+# A time_usec beyond this (us, about 11.6 days) is Unix time, not time since boot.
+BOOT_USEC_MAX = 1e12
 REQUEST_PERIOD_S = 1.0  # local (wall) s between repeated requests
 FRESH_S = 1.0  # a stream heard within this many local s is flowing
 STATUS_RATE_HZ = 2.0  # EXTENDED_SYS_STATE, asked for with the SIM_STATE
@@ -44,6 +50,18 @@ NOT_AUTOPILOT_TYPES = {
     mavlink.MAV_TYPE_GIMBAL,
     mavlink.MAV_TYPE_ADSB,
 }
+
+
+def _boot_time_s(msg: Any) -> float | None:
+    """The autopilot's boot time (s) a message carries: ``time_boot_ms``, or a ``time_usec``
+    that is time since boot (not Unix time); None without one."""
+    t_ms = getattr(msg, "time_boot_ms", None)
+    if t_ms is not None:
+        return t_ms * 1e-3
+    t_us = getattr(msg, "time_usec", None)
+    if t_us is not None and 0 < t_us < BOOT_USEC_MAX:
+        return t_us * 1e-6
+    return None
 
 
 def is_autopilot_heartbeat(msg: Any) -> bool:
@@ -102,7 +120,7 @@ class TruthSource:
         self.system_id: int | None = None
         self.component_id: int | None = None
         self.other_vehicles = 0  # truth messages of another system or component, ignored
-        self.unstamped = 0  # SIM_STATEs before any time_boot_ms: dropped
+        self.unstamped = 0  # truth without a time of its own before any clock: dropped
         self.latlon_kind: str | None = None
         self.requests_sent = 0
         self._clock_s: float | None = None
@@ -141,11 +159,13 @@ class TruthSource:
                 self.other_vehicles += 1
                 return None
             self._truth_rx = now
-            if kind == "HIL_STATE_QUATERNION":
+            if kind == "HIL_STATE_QUATERNION" and msg.time_usec > 0:
                 return from_hil_state_quaternion(msg)
             if self._clock_s is None:
                 self.unstamped += 1
                 return None
+            if kind == "HIL_STATE_QUATERNION":
+                return from_hil_state_quaternion(msg, self._clock_s)
             _, _, latlon_kind = sim_state_latlon(msg)
             if latlon_kind != self.latlon_kind:
                 self.latlon_kind = latlon_kind
@@ -156,10 +176,9 @@ class TruthSource:
                         "degE7" if latlon_kind == "float_degE7" else "degrees",
                     )
             return from_sim_state(msg, self._clock_s)
-        t_ms = getattr(msg, "time_boot_ms", None)
-        if t_ms is not None and self.name == "sim_state":
+        t_s = _boot_time_s(msg)
+        if t_s is not None:
             wanted = (self.system_id, self.component_id) if self.system_id is not None else None
-            t_s = t_ms * 1e-3
             # The newest time: a message built earlier but sent later must not move it back;
             # a jump back of more than a second is a restarted autopilot.
             newer = self._clock_s is None or t_s >= self._clock_s or t_s < self._clock_s - 1.0

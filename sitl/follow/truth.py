@@ -91,10 +91,11 @@ def unit_quaternion(q: Sequence[float]) -> Quat:
     return w / n, x / n, y / n, z / n
 
 
-def from_hil_state_quaternion(msg: Any) -> GeoTruth:
-    """The truth of a HIL_STATE_QUATERNION (units in the module docstring)."""
+def from_hil_state_quaternion(msg: Any, t_s: float | None = None) -> GeoTruth:
+    """The truth of a HIL_STATE_QUATERNION (units in the module docstring), stamped by its
+    ``time_usec``, or ``t_s`` (s of autopilot time) when the caller has it from elsewhere."""
     return GeoTruth(
-        t_s=msg.time_usec * 1e-6,
+        t_s=msg.time_usec * 1e-6 if t_s is None else t_s,
         where=Geodetic(msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3),
         velocity_ned=(msg.vx * 0.01, msg.vy * 0.01, msg.vz * 0.01),
         q=unit_quaternion(msg.attitude_quaternion),

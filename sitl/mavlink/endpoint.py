@@ -41,6 +41,9 @@ CAPABILITIES = (
 )
 FLIGHT_SW_VERSION = (1 << 24) | (16 << 16) | (0 << 8) | 255  # "1.16.0 release", like PX4's encoding
 STATUSTEXT_LEN = 50
+# The display link's clock message (HIL_ACTUATOR_CONTROLS) rate, sim Hz: PX4 SIH sends it at
+# about 125 Hz; 50 keeps the SITL cheap and the truth's stamps exact (both leave in one tick).
+DISPLAY_CLOCK_HZ = 50.0
 # MAVLink deprecated PROTOCOL_VERSION in 2025 (PX4 and QGC are dropping it) and pymavlink 2.4.50
 # no longer defines it: answered where the installed dialect still has it, else denied like
 # any message this SITL does not build.
@@ -123,8 +126,13 @@ class MavlinkEndpoint:
             except OSError:
                 self.close()
                 raise
+            # As PX4 SIH: the truth without a time, and the clock (HIL_ACTUATOR_CONTROLS'
+            # time_usec; PX4 sends it at about 125 Hz) first when both are due.
             self._streams[self.display] = StreamScheduler(
-                {"HIL_STATE_QUATERNION": cfg.display_rate_hz}
+                {
+                    "HIL_ACTUATOR_CONTROLS": DISPLAY_CLOCK_HZ,
+                    "HIL_STATE_QUATERNION": cfg.display_rate_hz,
+                }
             )
         if signing_key is not None:
             for link_id, link in enumerate(self.links):

@@ -46,6 +46,7 @@ class WorldView(Protocol):
     estimate: Any  # sitl.vehicle.sensors.Estimate (what the autopilot flies on)
     autopilot: Any  # sitl.autopilot.autopilot.Autopilot
     home: HomePosition
+    motor_cmd: tuple[float, ...]  # normalized motor commands of the last step (0..1)
 
 
 @dataclass(frozen=True)
@@ -275,7 +276,8 @@ def build_hil_state_quaternion(mav: mavlink.MAVLink, w: WorldView) -> mavlink.MA
     speed_cm_s = min(65535, round(100.0 * math.sqrt(vn * vn + ve * ve + vd * vd)))
     ax, ay, az = (_int16(a / G_M_S2 * 1000.0) for a in v.specific_force_frd)
     return mav.hil_state_quaternion_encode(
-        _us(w.t),
+        0,  # as PX4 (v1.14-1.16) sends it: the time is HIL_ACTUATOR_CONTROLS'
+
         [float(c) for c in v.quaternion],
         *v.rates_frd,
         round(lat * 1e7),
@@ -290,6 +292,17 @@ def build_hil_state_quaternion(mav: mavlink.MAVLink, w: WorldView) -> mavlink.MA
         ay,
         az,
     )
+
+
+def build_hil_actuator_controls(
+    mav: mavlink.MAVLink, w: WorldView
+) -> mavlink.MAVLink_message:
+    """The motor commands (0..1), as PX4 SIH's display link carries them, with the time
+    (us since boot) that its HIL_STATE_QUATERNION leaves out."""
+    controls = [float(c) for c in w.motor_cmd][:16]
+    controls += [0.0] * (16 - len(controls))
+    armed = mavlink.MAV_MODE_FLAG_SAFETY_ARMED if w.autopilot.armed else 0
+    return mav.hil_actuator_controls_encode(_us(w.t), controls, armed, 0)
 
 
 def build_sim_state(mav: mavlink.MAVLink, w: WorldView) -> mavlink.MAVLink_message:
@@ -337,6 +350,7 @@ BUILDERS: dict[str, Builder] = {
     "POSITION_TARGET_LOCAL_NED": build_position_target_local_ned,
     "SIM_STATE": build_sim_state,
     "HIL_STATE_QUATERNION": build_hil_state_quaternion,
+    "HIL_ACTUATOR_CONTROLS": build_hil_actuator_controls,
 }
 
 MSG_ID_TO_NAME: dict[int, str] = {

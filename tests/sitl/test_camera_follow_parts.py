@@ -77,7 +77,8 @@ def test_hil_state_quaternion_decodes_to_the_truth_within_its_resolution() -> No
     q = from_euler(0.1, -0.05, 2.5)
     truth = world(12.3456, (1.2345, -0.4321, -2.9876), (0.5, -0.25, 0.1), q)
     msg = roundtrip(build_hil_state_quaternion(MAV, truth))
-    sample = to_local(from_hil_state_quaternion(msg), ORIGIN)
+    assert msg.time_usec == 0  # as PX4 sends it: the time comes from HIL_ACTUATOR_CONTROLS
+    sample = to_local(from_hil_state_quaternion(msg, 12.3456), ORIGIN)
     assert sample.t_s == pytest.approx(12.3456, abs=1e-6)
     err = np.abs(np.subtract(sample.position_ned, (1.2345, -0.4321, -2.9876)))
     assert err[0] <= HALF_STEP_N + 1e-6 and err[1] <= HALF_STEP_E + 1e-6 and err[2] <= 0.5e-3
@@ -188,6 +189,28 @@ def test_requests_repeat_until_every_one_is_answered_and_after_the_truth_stops()
     assert not src.requests(mav, 2.5)  # answered and flowing
     assert src.requests(mav, 3.2)  # no truth for more than FRESH_S: asked again
     assert TruthSource("px4_sih", 40.0, own_system=247).requests(mav, 0.0) is False
+
+
+def test_px4s_untimed_truth_is_stamped_by_hil_actuator_controls() -> None:
+    # PX4 (v1.14-1.16) sends HIL_STATE_QUATERNION with time_usec 0 on SIH's display link, and
+    # HIL_ACTUATOR_CONTROLS (time_usec since boot, ~125 Hz) beside it.
+    ap = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    src = TruthSource("px4_sih", 25.0, own_system=247)
+    truth = world(5.0, (0, 0, -1), (0, 0, 0), (1, 0, 0, 0))
+    state = build_hil_state_quaternion(ap, truth)
+    assert src.feed(roundtrip_from(ap, state), 0.0) is None and src.unstamped == 1
+    clock = ap.hil_actuator_controls_encode(4_996_000, [0.0] * 16, 0, 0)
+    src.feed(roundtrip_from(ap, clock), 0.01)
+    got = src.feed(roundtrip_from(ap, state), 0.02)
+    assert got is not None and got.t_s == pytest.approx(4.996)
+    # Unix time in a time_usec is no clock.
+    src.feed(
+        roundtrip_from(
+            ap, ap.hil_actuator_controls_encode(1_766_000_000_000_000, [0.0] * 16, 0, 0)
+        ),
+        0.03,
+    )  # noqa: E501
+    assert src.feed(roundtrip_from(ap, state), 0.04).t_s == pytest.approx(4.996)
 
 
 def test_status_comes_from_the_autopilots_heartbeat_not_the_cameras() -> None:
