@@ -12,7 +12,7 @@ from pathlib import Path
 
 import yaml
 
-from companion.schema import ProfileError, positive
+from companion.schema import ProfileError, positive, yaml_problem
 
 
 @dataclass(frozen=True)
@@ -70,7 +70,7 @@ def load_taught(path: str | Path) -> TaughtPose:
             key, f"cannot read {path}: {exc.strerror} (run `companion teach`)"
         ) from None
     except yaml.YAMLError as exc:
-        raise ProfileError(key, f"{path} is not valid YAML/JSON: {exc}") from None
+        raise ProfileError(key, f"{path} is not valid YAML/JSON: {yaml_problem(exc)}") from None
     try:
         a_star = float(doc["a_star_m2"])
         s_star = tuple(float(v) for v in doc["s_star"])

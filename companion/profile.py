@@ -10,12 +10,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import yaml
-
 from companion.control.config import ControlConfig, load_control_profile
 from companion.desired import DesiredConfig
 from companion.link.config import LinkConfig, load_link_config
-from companion.schema import ProfileError, build, non_negative
+from companion.schema import ProfileError, build, non_negative, read_document
 from companion.supervisor.config import SupervisorConfig
 from companion.vision.config import CameraModel, TargetModel, VisionConfig, load_vision_profile
 
@@ -80,28 +78,40 @@ class Profile:
     servo: ServoConfig
 
 
-def load_profile(path: str | Path) -> Profile:
-    """Load and check a companion profile; raise ProfileError naming the bad key."""
+def load_profile(path: str | Path, *, read_taught: bool = True) -> Profile:
+    """Load and check a companion profile; raise ProfileError naming the bad key.
+
+    Everything a command reads later is read here, so that a bad file fails before anything
+    starts: the design file (present, made for these numbers) and the taught pose
+    (``desired.taught_file``; not with ``read_taught`` false, for ``companion teach``, which
+    writes it)."""
     path = Path(path)
-    try:
-        doc = yaml.safe_load(path.read_text())
-    except OSError as exc:
-        raise ProfileError("<file>", f"cannot read {path}: {exc.strerror}") from None
-    except yaml.YAMLError as exc:
-        raise ProfileError("<file>", f"{path} is not valid YAML: {exc}") from None
-    if not isinstance(doc, dict):
-        raise ProfileError("<root>", f"{path} must hold a mapping of sections")
+    doc = read_document(path)
     unknown = sorted(set(map(str, doc)) - set(SECTIONS) - set(FOREIGN))
     if unknown:
         raise ProfileError(unknown[0], f"unknown section (expected: {', '.join(SECTIONS)})")
-    camera, target, vision, desired = load_vision_profile(path)
+    camera, target, vision, desired = load_vision_profile(path, read_taught=read_taught)
     control, _ = load_control_profile(path)
     link = load_link_config(path)
     supervisor = build(SupervisorConfig, doc.get("supervisor"), "supervisor")
     servo = build(ServoConfig, doc.get("servo"), "servo")
-    if not Path(control.design_file).is_file():
-        raise ProfileError(
-            "control.design_file",
-            f"{control.design_file} does not exist (run `companion design --profile {path}`)",
-        )
+    _check_design_file(control, desired.height_m, path)
     return Profile(path, camera, target, desired, vision, control, link, supervisor, servo)
+
+
+def _check_design_file(control: ControlConfig, z_star: float, path: Path) -> None:
+    """ProfileError naming ``control.design_file`` unless it holds a design of these numbers."""
+    from companion.control import design
+
+    file = control.design_file
+    redo = f"run `companion design --profile {path}`"
+    if not Path(file).is_file():
+        raise ProfileError("control.design_file", f"{file} does not exist ({redo})")
+    try:
+        d = design.load(file)
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ProfileError(
+            "control.design_file", f"{file} is not a design file: {exc} ({redo})"
+        ) from None
+    if d.fingerprint != design.fingerprint(design.design_inputs(control, z_star)):
+        raise ProfileError("control.design_file", f"{file} was made for other numbers ({redo})")

@@ -48,4 +48,8 @@ def main(argv: list[str]) -> int:
     # telemetry: with CPython's default 5 ms GIL switch interval a worker that wants the GIL
     # back can wait that long, several times per frame. 0.5 ms bounds each wait.
     sys.setswitchinterval(SWITCH_INTERVAL_S)
-    return asyncio.run(run_companion(profile, args.instance, args.log_dir))
+    try:
+        return asyncio.run(run_companion(profile, args.instance, args.log_dir))
+    except ProfileError as exc:  # raised building the link or the pipeline: nothing started
+        print(f"companion: {exc}", file=sys.stderr)
+        return 2

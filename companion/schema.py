@@ -14,7 +14,10 @@ import math
 import types
 import typing
 from collections.abc import Callable, Mapping
+from pathlib import Path
 from typing import Any, TypeVar
+
+import yaml
 
 T = TypeVar("T")
 
@@ -26,6 +29,30 @@ class ProfileError(ValueError):
         super().__init__(f"profile key '{key}': {reason}")
         self.key = key
         self.reason = reason
+
+
+def yaml_problem(exc: yaml.YAMLError) -> str:
+    """A YAML parser error on one line: what is wrong and where (line, column from 1)."""
+    mark = getattr(exc, "problem_mark", None)
+    problem = getattr(exc, "problem", None) or str(exc)
+    where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+    return " ".join(f"{problem}{where}".split())
+
+
+def read_document(path: str | Path) -> dict[str, Any]:
+    """The mapping of sections a YAML profile holds; :class:`ProfileError` (one line) when the
+    file cannot be read, is not YAML or holds no mapping."""
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ProfileError("<file>", f"cannot read {path}: {exc.strerror}") from None
+    try:
+        doc = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ProfileError("<file>", f"{path} is not valid YAML: {yaml_problem(exc)}") from None
+    if not isinstance(doc, dict):
+        raise ProfileError("<root>", f"{path} must hold a mapping of sections")
+    return doc
 
 
 def check(predicate: Callable[[Any], bool], why: str) -> dict[str, Any]:

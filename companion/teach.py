@@ -238,7 +238,7 @@ def main(argv: list[str]) -> int:
     from companion.profile import load_profile
 
     try:
-        profile = load_profile(args.profile)
+        profile = load_profile(args.profile, read_taught=False)  # it writes the taught pose
         report, m = asyncio.run(run_teach(profile, args.instance, args.frames, args.timeout))
     except ProfileError as exc:
         print(f"companion teach: {args.profile}: {exc}", file=sys.stderr)

@@ -13,10 +13,9 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-import yaml
 
 from companion.desired import DesiredConfig
-from companion.schema import ProfileError, build, check, non_negative, positive
+from companion.schema import ProfileError, build, check, non_negative, positive, read_document
 
 
 def _all_positive(why: str = "every entry must be > 0") -> dict[str, Any]:
@@ -322,9 +321,7 @@ def load_control_profile(path: str | Path) -> tuple[ControlConfig, DesiredConfig
     config holds an absolute path.
     """
     path = Path(path)
-    with path.open(encoding="utf-8") as fh:
-        doc = yaml.safe_load(fh)
-    control, desired = control_from_mapping(doc)
+    control, desired = control_from_mapping(read_document(path))
     design_path = Path(control.design_file).expanduser()
     if not design_path.is_absolute():
         design_path = (path.parent / design_path).resolve()

@@ -12,12 +12,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
-import yaml
 from pymavlink.dialects.v20 import common as mavlink
 
 from companion.link.errors import LinkConfigError
 from companion.link.url import LinkUrl, UdpUrl, offset_port, parse_url
-from companion.schema import ProfileError, build, check, non_negative, positive
+from companion.schema import ProfileError, build, check, non_negative, positive, read_document
 
 
 def _url_ok(text: str) -> bool:
@@ -152,10 +151,4 @@ def with_instance(cfg: LinkConfig, n: int) -> LinkConfig:
 
 def load_link_config(path: str | Path) -> LinkConfig:
     """The ``link:`` section of a YAML profile (defaults if absent); ProfileError names the key."""
-    try:
-        doc = yaml.safe_load(Path(path).read_text())
-    except (OSError, yaml.YAMLError) as exc:
-        raise ProfileError("<file>", f"cannot read {path}: {exc}") from None
-    if not isinstance(doc, dict):
-        raise ProfileError("<root>", f"{path} must hold a mapping of sections")
-    return build(LinkConfig, doc.get("link"), "link")
+    return build(LinkConfig, read_document(path).get("link"), "link")

@@ -13,10 +13,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
-import yaml
-
-from companion.desired import DesiredConfig
-from companion.schema import ProfileError, build, check, non_negative, positive
+from companion.desired import DesiredConfig, load_taught
+from companion.schema import ProfileError, build, check, non_negative, positive, read_document
 
 
 @dataclass(frozen=True)
@@ -175,22 +173,15 @@ class VisionConfig:
 
 
 def load_vision_profile(
-    path: str | Path,
+    path: str | Path, *, read_taught: bool = True
 ) -> tuple[CameraModel, TargetModel, VisionConfig, DesiredConfig]:
     """Read ``camera``, ``target``, ``vision`` and ``desired`` from a YAML profile.
 
-    Other sections are ignored. Raises :class:`ProfileError` naming the dotted key.
+    Other sections are ignored. Raises :class:`ProfileError` naming the dotted key, also for a
+    ``desired.taught_file`` that cannot be read (unless ``read_taught`` is false: for the
+    command that writes it).
     """
-    try:
-        text = Path(path).read_text()
-    except OSError as exc:
-        raise ProfileError("<file>", f"cannot read {path}: {exc.strerror}") from None
-    try:
-        doc = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise ProfileError("<file>", f"{path} is not valid YAML: {exc}") from None
-    if not isinstance(doc, dict):
-        raise ProfileError("<root>", f"{path} must hold a mapping of sections")
+    doc = read_document(path)
     for section in ("camera", "target"):
         if section not in doc:
             raise ProfileError(section, f"missing in {path}")
@@ -198,6 +189,8 @@ def load_vision_profile(
     target = build(TargetModel, doc["target"], "target")
     vision = build(VisionConfig, doc.get("vision"), "vision")
     desired = build(DesiredConfig, doc.get("desired"), "desired").resolved(Path(path).parent)
+    if read_taught and desired.taught_file is not None:
+        load_taught(desired.taught_file)
     count = vision.detector.expected_count
     if count is not None and count != len(target.points_m):
         raise ProfileError(
