@@ -129,6 +129,17 @@ def default_out(profile: Any) -> Path:
     return Path(profile.path).with_suffix(".taught.yaml")
 
 
+def taught_file_value(out: Path, profile_path: Path) -> str:
+    """What ``desired.taught_file`` must say for the profile to find ``out``: relative paths
+    there are relative to the profile's directory, so ``out`` relative to it when inside it,
+    else absolute."""
+    full = out.resolve()
+    try:
+        return str(full.relative_to(Path(profile_path).resolve().parent))
+    except ValueError:
+        return str(full)
+
+
 def write_taught(path: Path, doc: dict[str, Any]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     if path.suffix == ".json":
@@ -264,7 +275,8 @@ def main(argv: list[str]) -> int:
         print(f"warning: {warning}")
     print(f"wrote {out}")
     if profile.desired.taught_file is None or Path(profile.desired.taught_file) != out.resolve():
-        print(f"to fly it: set `desired: taught_file: {out}` in {profile.path}")
+        value = taught_file_value(out, profile.path)
+        print(f"to fly it: set `desired: taught_file: {value}` in {profile.path}")
     print(json.dumps({"ok": True, "out": str(out), **doc}))
     return 0
 

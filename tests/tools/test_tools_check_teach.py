@@ -13,6 +13,7 @@ from sitl_process import PROFILE, free_instance, running_sitl
 from companion.check import main as check_main
 from companion.desired import load_taught
 from companion.link.config import load_link_config
+from companion.profile import load_profile
 from companion.teach import main as teach_main
 
 A_STAR = 3.2144e-6  # SPEC.md section 3: a at the desired pose, lambda = 2.8 mm
@@ -134,3 +135,25 @@ def test_check_through_a_video_stream_as_on_hardware(tmp_path: Path, capsys) -> 
     assert code == 0, report
     assert report["camera"]["resolution_px"] == [648, 486]
     assert report["detection"]["s"] == pytest.approx([0, 0, 1, 0], abs=0.01)
+
+
+def test_teach_prints_the_taught_file_the_profile_finds(
+    sitl, tmp_path: Path, capsys, monkeypatch
+) -> None:
+    # The profile names its taught file relative to its own directory, not to the shell's.
+    (tmp_path / "config").mkdir()
+    profile = _quick_profile(tmp_path).rename(tmp_path / "config" / "rig.yaml")
+    monkeypatch.chdir(tmp_path)
+    argv = ["--profile", "config/rig.yaml", "--instance", str(sitl.instance), "--frames", "3"]
+    assert teach_main(argv) == 0
+    out = capsys.readouterr().out
+    hint = next(line for line in out.splitlines() if line.startswith("to fly it:"))
+    value = hint.split("taught_file: ")[1].split("`")[0]
+    assert value == "rig.taught.yaml", hint
+    doc = yaml.safe_load(profile.read_text())
+    doc["desired"] = {**doc["desired"], "a_star_m2": None, "taught_file": value}
+    profile.write_text(yaml.safe_dump(doc))
+    assert load_profile(profile).desired.taught_file == str(tmp_path / "config" / value)
+    outside = tmp_path / "elsewhere.yaml"  # outside the profile's directory: absolute
+    assert teach_main([*argv, "--out", str(outside)]) == 0
+    assert f"taught_file: {outside}`" in capsys.readouterr().out
