@@ -173,6 +173,8 @@ class Companion:
         self._follower: asyncio.Task[None] | None = None
         self._solver_failures = 0
         self._stop = False
+        self._stop_event = asyncio.Event()
+        self._connected = False
         self._engaged = profile.supervisor.auto  # a GCS start/stop command changes it
         self._tasks: set[asyncio.Task[Any]] = set()
         # Autopilot times (us) of the newest features: received, features ready; and of the
@@ -202,13 +204,20 @@ class Companion:
             source = make_frame_source(
                 self.vision_cfg, self.profile.camera, self._clock_us, decode=False
             )
-            await self.link.connect()
+            if not await self._connect_unless_stopped():
+                return 0  # never connected: nothing to hand back
             self.link.add_setpoint_listener(self._on_setpoint_sent)
             if not self.link.set_command_handler(self._on_command):
                 log.info("this link backend cannot receive GCS commands (start/stop)")
             async with source:
-                self._spawn(self._frames(source), "frames")
-                return await self._control()
+                frames = self._spawn(self._frames(source), "frames")
+                try:
+                    return await self._control()
+                finally:
+                    # Before the source closes: a source closed under its reader ends it,
+                    # which is no failure at shutdown.
+                    frames.cancel()
+                    await asyncio.gather(frames, return_exceptions=True)
         finally:
             for task in self._tasks:
                 task.cancel()
@@ -237,8 +246,32 @@ class Companion:
         return mavlink.MAV_RESULT_ACCEPTED
 
     def request_stop(self) -> None:
-        log.info("stop requested: holding and handing back")
+        if self._connected:
+            log.info("stop requested: holding and handing back")
+        else:
+            log.info("stop requested before the link connected: exiting")
         self._stop = True
+        self._stop_event.set()
+
+    async def _connect_unless_stopped(self) -> bool:
+        """Connect the link; False when a stop request comes first (the connect is cancelled:
+        the vehicle was never commanded, so there is nothing to hand back)."""
+        if self._stop:
+            return False
+        connect = asyncio.ensure_future(self.link.connect())
+        stop = asyncio.ensure_future(self._stop_event.wait())
+        try:
+            await asyncio.wait((connect, stop), return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            for task in (connect, stop):
+                if not task.done():
+                    task.cancel()
+            await asyncio.gather(connect, stop, return_exceptions=True)
+        if connect.cancelled():
+            return False
+        connect.result()  # the link's error, if it failed
+        self._connected = True
+        return True
 
     def _build_nmpc(self) -> RobustNMPC:
         p = self.profile
@@ -293,7 +326,10 @@ class Companion:
                 frame = await anext(source)
             except FrameTimeoutError:
                 continue  # no frame for a while: the supervisor sees the age grow
-            except (FrameSourceError, StopAsyncIteration) as exc:
+            except StopAsyncIteration:
+                log.warning("frame source ended: no more frames")
+                return
+            except FrameSourceError as exc:
                 log.error("frame source ended: %s", exc)
                 return
             received_us = self.link.autopilot_time_us()

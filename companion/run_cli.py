@@ -1,8 +1,9 @@
 """``companion run --profile P [--instance N] [--log-dir DIR]``: the servo daemon.
 
 Exit codes: 0 when the supervisor finished normally (or after SIGINT/SIGTERM, having held and
-handed the vehicle back), 1 when something failed at run time (link, camera, a refused
-command), 2 for a bad profile or option (the message names the key).
+handed the vehicle back, or at once when the link had not connected yet), 1 when something
+failed at run time (link, camera, a refused command), 2 for a bad profile or option (the
+message names the key).
 """
 
 from __future__ import annotations
