@@ -521,8 +521,10 @@ def _bound(
     fn: ca.Function, args: dict[str, np.ndarray], res: dict[str, np.ndarray]
 ) -> tuple[Any, Any]:
     """``fn``'s call buffer bound by name to the arrays of ``args`` and ``res``, and its
-    trigger: a call then costs about 1 us and allocates nothing."""
-    buf, trigger = fn.buffer()
+    trigger: a call then costs about 1 us and allocates nothing. The buffer allocates the
+    function's memory, where a qpOASES solver prints its banner."""
+    with _quiet_stdout():
+        buf, trigger = fn.buffer()
     for i, key in enumerate(fn.name_in()):
         buf.set_arg(i, memoryview(args[key]))
     for i, key in enumerate(fn.name_out()):

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import dataclasses
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -365,3 +368,24 @@ def test_prepare_refuses_what_it_cannot_warm(paper_nmpc, design) -> None:
     assert design.in_terminal_set(inside)
     assert not paper_nmpc.prepare(inside, 0.1)  # dual mode: the local law's step
     assert paper_nmpc.prepare(first.x_pred[1], 0.1)
+
+
+def test_building_the_qpoases_solver_prints_nothing_on_stdout() -> None:
+    # qpOASES prints a licence banner when a solver's memory is allocated; the companion's
+    # stdout carries its summary line (and a tool's JSON), so it must stay silent. A child
+    # process: C's stdout is block-buffered into a pipe and flushed only at its exit.
+    root = Path(__file__).resolve().parents[2]
+    code = (
+        "from companion.control import design as d\n"
+        "from companion.control.config import load_control_profile\n"
+        "from companion.control.nmpc import RobustNMPC\n"
+        "c, des = load_control_profile('config/sitl.yaml')\n"
+        "assert c.solver.qpsol == 'qpoases'\n"
+        "n = RobustNMPC(c, d.load(c.design_file, c, des.height_m), des.height_m, des.yaw_rad)\n"
+        "n.solve(n.x_ref)\n"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", code], cwd=root, capture_output=True, text=True, timeout=300
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout == ""
