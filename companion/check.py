@@ -3,7 +3,9 @@
 Opens the profile's link and camera, reports what it found and exits without commanding
 anything (it only asks for the profile's stream rates, as ``companion run`` does):
 - link: autopilot and vehicle type, system id, flight mode, armed and landed state, the
-  autopilot clock's rate, and the measured rate of every stream (Hz of the autopilot clock);
+  autopilot clock's rate, and the measured rate of every stream (Hz of the autopilot clock,
+  over a window long enough for the slowest requested stream: :func:`sampling_window_s`);
+  without a link (a port in use, no autopilot) nothing more is tried;
 - camera: source, resolution and binning, frames received and their rate;
 - detection: on live frames, with the attitude at each frame's capture time: the points found,
   s and the moment a (next to the profile's a*).
@@ -20,6 +22,7 @@ import asyncio
 import json
 import math
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +32,7 @@ from companion.cli import parse_tool_args
 from companion.schema import ProfileError
 
 REQUIRED_STREAMS = ("HEARTBEAT", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED")
+MIN_WINDOW_S = 2.0  # wall seconds of sampling at least, by default
 
 
 def _enum_name(enum: str, value: int | None) -> str:
@@ -43,7 +47,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--profile", required=True, type=Path)
     p.add_argument("--instance", type=int, default=0, help="SITL instance: offsets ports, ids")
     p.add_argument(
-        "--duration", type=float, default=2.0, help="wall seconds to sample streams and frames"
+        "--duration",
+        type=float,
+        help="wall seconds to sample streams and frames (default: long enough for the slowest"
+        " stream of link.stream_rates_hz, at least 2)",
     )
     p.add_argument(
         "--timeout", type=float, default=10.0, help="wall seconds to wait for healthy telemetry"
@@ -71,7 +78,24 @@ async def _check_link(link: Any, timeout_s: float) -> dict[str, Any]:
     return out
 
 
-def _link_facts(link: Any, rates: dict[str, float]) -> dict[str, Any]:
+def sampling_window_s(
+    duration_s: float | None, requested_hz: dict[str, float], clock_rate: float
+) -> float:
+    """Wall seconds to sample streams and frames: ``duration_s`` if given, else at least
+    MIN_WINDOW_S and long enough for the slowest requested stream (Hz of the autopilot clock,
+    which runs ``clock_rate`` times the wall clock) to arrive MIN_SAMPLES times, with half a
+    period to spare."""
+    from companion.rig import MIN_SAMPLES
+
+    if duration_s is not None:
+        return duration_s
+    slowest = min((hz for hz in requested_hz.values() if hz > 0), default=None)
+    if slowest is None:
+        return MIN_WINDOW_S
+    return max(MIN_WINDOW_S, (MIN_SAMPLES + 0.5) / slowest / max(clock_rate, 1e-3))
+
+
+def _link_facts(link: Any, rates: dict[str, float | None]) -> dict[str, Any]:
     s = link.state
     return {
         "system_id": link.cfg.target_system,
@@ -81,14 +105,18 @@ def _link_facts(link: Any, rates: dict[str, float]) -> dict[str, Any]:
         "armed": s.armed,
         "landed_state": _enum_name("MAV_LANDED_STATE", s.landed_state),
         "clock_rate": round(link.clock.rate, 3) if link.clock.rate_known else None,
-        "rates_hz": {k: round(v, 2) for k, v in rates.items()},
-        "missing_streams": [name for name in REQUIRED_STREAMS if rates.get(name, 0.0) <= 0],
+        "rates_hz": {k: None if v is None else round(v, 2) for k, v in rates.items()},
+        "missing_streams": [name for name in REQUIRED_STREAMS if name not in rates],
         "position_ned_m": [round(c, 3) for c in s.position_ned] if s.position_ned else None,
     }
 
 
-async def run_check(profile: Any, instance: int, duration_s: float, timeout_s: float) -> dict:
-    """Open link and camera of ``profile``, sample for ``duration_s``; the report as a dict."""
+async def run_check(
+    profile: Any, instance: int, duration_s: float | None, timeout_s: float
+) -> dict:
+    """Open link and camera of ``profile``, sample for ``duration_s`` (None: as long as the
+    slowest requested stream needs, :func:`sampling_window_s`); the report as a dict. Without
+    a link the camera is not opened: the report is complete at once."""
     from companion.link.config import with_instance
     from companion.rig import CountingLink, collect_features, vision_for_instance
     from companion.vision.frame import FrameSourceError
@@ -100,32 +128,42 @@ async def run_check(profile: Any, instance: int, duration_s: float, timeout_s: f
     link = CountingLink(with_instance(profile.link, instance))
     link.add_attitude_sink(pipeline.history)
     report: dict[str, Any] = {}
+    frames = None
+
+    def clock_us() -> int:
+        now = link.autopilot_time_us()
+        return int(now) if now is not None else 0
+
+    source = make_frame_source(vision, profile.camera, clock_us)
+    camera: dict[str, Any] = {"source": getattr(source, "name", str(vision.source.kind))}
     try:
         report["link"] = await _check_link(link, timeout_s)
+        if not report["link"]["found"]:
+            # A port taken or no autopilot: the link's error says it all, and waiting for
+            # frames (stamped on the autopilot's clock) would double the wait.
+            camera.update(found=False, error="not checked: no link")
+            report.update(camera=camera, detection=_detection(None, pipeline), ok=False)
+            return report
+        rate = link.clock.rate if link.clock.rate_known else 1.0
+        window_s = sampling_window_s(duration_s, profile.link.stream_rates_hz, rate)
+        report["link"]["sampled_s"] = round(window_s, 2)
         mark = link.mark()
-
-        def clock_us() -> int:
-            now = link.autopilot_time_us()
-            return int(now) if now is not None else 0
-
-        source = make_frame_source(vision, profile.camera, clock_us)
-        camera: dict[str, Any] = {"source": getattr(source, "name", str(vision.source.kind))}
         try:
             async with asyncio.timeout(timeout_s):
                 await source.open()
         except (FrameSourceError, TimeoutError) as exc:
             camera.update(found=False, error=str(exc) or "open timed out")
-            frames = None
         else:
             try:
-                # At least duration_s: the stream rates are measured over the same window.
+                # At least the window: the stream rates are measured over the same one.
                 frames = await collect_features(
-                    source, pipeline, 1, timeout_s + duration_s, min_wall_s=duration_s
+                    source, pipeline, 1, timeout_s + window_s, min_wall_s=window_s
                 )
             finally:
                 await source.close()
-        if report["link"]["found"]:
-            report["link"].update(_link_facts(link, link.rates_since(mark)))
+        if time.monotonic() < mark + window_s:  # the camera failed early: sample on
+            await asyncio.sleep(mark + window_s - time.monotonic())
+        report["link"].update(_link_facts(link, link.rates_since(mark)))
     finally:
         await link.close()
     if frames is not None:
@@ -180,9 +218,9 @@ def format_report(report: dict[str, Any]) -> str:
         for key in ("system_id", "autopilot", "vehicle_type", "mode", "armed", "landed_state"):
             lines.append(f"  {key:<22} {link.get(key)}")
         lines.append(f"  {'clock rate':<22} {link.get('clock_rate')} autopilot s per wall s")
-        lines.append(f"  {'stream':<30} {'Hz (autopilot clock)':>20}")
+        lines.append(f"  {'stream':<30} {'Hz (autopilot clock)':>20}  (over {link['sampled_s']} s)")
         for name, hz in link.get("rates_hz", {}).items():
-            lines.append(f"  {name:<30} {hz:>20.2f}")
+            lines.append(f"  {name:<30} {'too few samples' if hz is None else f'{hz:.2f}':>20}")
         if link.get("missing_streams"):
             lines.append(f"  MISSING: {', '.join(link['missing_streams'])}")
     cam = report["camera"]
@@ -207,7 +245,7 @@ def main(argv: list[str]) -> int:
     args = parse_tool_args(_parser(), argv)
     if isinstance(args, int):
         return args
-    if not 0 <= args.instance <= 200 or args.duration <= 0 or args.timeout <= 0:
+    if not 0 <= args.instance <= 200 or (args.duration or 1) <= 0 or args.timeout <= 0:
         print(
             "companion check: --instance in 0..200, --duration and --timeout > 0", file=sys.stderr
         )

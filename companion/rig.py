@@ -34,39 +34,44 @@ def vision_for_instance(vision: VisionConfig, n: int) -> VisionConfig:
     return vision
 
 
+MIN_SAMPLES = 2  # arrivals of a stream for a rate: one period between the first and the last
+
+
 class CountingLink(MavlinkLink):
-    """A :class:`MavlinkLink` that also counts the autopilot's messages by type, so a bench
-    check can report the rate of each stream."""
+    """A :class:`MavlinkLink` that also records when each of the autopilot's messages
+    arrived, by type, so a bench check can report the rate of each stream."""
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
-        self.message_counts: Counter[str] = Counter()
+        self.arrivals: dict[str, list[float]] = {}  # local s
 
     def _dispatch(self, msg: Any, now: float, addr: Any) -> None:
         if (msg.get_srcSystem(), msg.get_srcComponent()) == (
             self.cfg.target_system,
             self.cfg.target_component,
         ):
-            self.message_counts[msg.get_type()] += 1
+            self.arrivals.setdefault(msg.get_type(), []).append(now)
         super()._dispatch(msg, now, addr)
 
-    def mark(self) -> tuple[Counter[str], int | None, float]:
-        """A snapshot (counts, autopilot us, local s) for :meth:`rates_since`."""
-        return Counter(self.message_counts), self.autopilot_time_us(), time.monotonic()
+    def mark(self) -> float:
+        """Now (local s), for :meth:`rates_since`."""
+        return time.monotonic()
 
-    def rates_since(self, mark: tuple[Counter[str], int | None, float]) -> dict[str, float]:
-        """Messages per second of the AUTOPILOT's clock since ``mark``, by type (local
-        seconds when the autopilot clock is unknown)."""
-        counts, t0_us, t0_local = mark
-        t1_us = self.autopilot_time_us()
-        if t0_us is not None and t1_us is not None and t1_us > t0_us:
-            span = (t1_us - t0_us) / 1e6
-        else:
-            span = time.monotonic() - t0_local
-        if span <= 0:
-            return {}
-        diff = self.message_counts - counts
-        return {name: n / span for name, n in sorted(diff.items())}
+    def rates_since(self, mark: float) -> dict[str, float | None]:
+        """Messages per second of the AUTOPILOT's clock (local seconds when its rate is
+        unknown), by type, of the messages that arrived since ``mark``: (n - 1) over the time
+        from the first arrival to the last, which does not depend on where the window's edges
+        fall (n over the window does: 0.5 Hz for a 1 Hz stream in 2 s). None for a type that
+        arrived fewer than MIN_SAMPLES times (too few samples for a rate)."""
+        per_local_s = self.clock.rate if self.clock.rate_known else 1.0
+        out: dict[str, float | None] = {}
+        for name in sorted(self.arrivals):
+            t = [s for s in self.arrivals[name] if s >= mark]
+            if not t:
+                continue
+            span = (t[-1] - t[0]) * per_local_s
+            out[name] = (len(t) - 1) / span if len(t) >= MIN_SAMPLES and span > 0 else None
+        return out
 
 
 @dataclass

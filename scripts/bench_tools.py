@@ -62,6 +62,7 @@ def main() -> int:
             code, rep = _quiet(check_main, ["--profile", str(PROFILE), "--instance", str(n)])
             out["check_wall_s"] = round(time.perf_counter() - t0, 3)
             out["check_ok"] = code == 0 and rep["ok"]
+            out["check_sampled_s"] = rep["link"].get("sampled_s")
             teach = {}
             for frames in args.frames:
                 dest = Path(tmp) / f"taught_{frames}.yaml"
@@ -84,7 +85,8 @@ def main() -> int:
             sitl.wait(10)
     print(f"{'measure':<34} value")
     print(f"{'plot (6 PNGs, recorded flight) s':<34} {out['plot_s']:.3f}")
-    print(f"{'check wall s (2 s sampling)':<34} {out['check_wall_s']:.3f}  ok={out['check_ok']}")
+    sampled = f"check wall s ({out['check_sampled_s']} s sampling)"
+    print(f"{sampled:<34} {out['check_wall_s']:.3f}  ok={out['check_ok']}")
     print(
         f"{'teach frames':>12} {'wall s':>8} {'a*/a*_spec - 1':>15} "
         f"{'std(a)/a*':>10} {'max std(s)':>11}"

@@ -4,6 +4,8 @@ at the desired pose (scenario ``desired``: (0, 0, -1) m, yaw 0, no disturbance).
 from __future__ import annotations
 
 import json
+import socket
+import time
 from pathlib import Path
 
 import pytest
@@ -40,10 +42,13 @@ def test_check_reports_link_camera_and_detection(sitl, capsys) -> None:
     assert link["mode"] == "AUTO.LOITER" and link["armed"] is True
     assert 1.2 < link["clock_rate"] < 2.2  # the SITL runs at 2x (less when the machine is busy)
     # The streams come at the rates the profile asks for (autopilot clock), measured over a
-    # 2 s window.
+    # window long enough for the slowest (HOME_POSITION, 0.5 Hz); the SITL's own 1 Hz ones
+    # at 1 Hz, whatever the window's edges.
     wanted = load_link_config(PROFILE).stream_rates_hz
-    for name in ("ATTITUDE_QUATERNION", "LOCAL_POSITION_NED"):
+    for name in ("ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "HOME_POSITION"):
         assert link["rates_hz"][name] == pytest.approx(wanted[name], rel=0.15), name
+    for name in ("SYSTEM_TIME", "GPS_RAW_INT"):
+        assert link["rates_hz"][name] == pytest.approx(1.0, rel=0.05), name
     assert cam["resolution_px"] == [648, 486] and cam["binning"] == 4
     assert 7.0 < cam["frame_rate_hz"] < 11.0  # 10 Hz of SITL time; a busy reader skips some
     assert det["found"] and det["points"] == 4
@@ -92,6 +97,24 @@ def test_nothing_answering_exits_1(tmp_path: Path, capsys) -> None:
     assert not report["ok"] and not report["link"]["found"] and not report["camera"]["found"]
     assert teach_main([*argv, "--out", str(tmp_path / "t.yaml")]) == 1
     assert not (tmp_path / "t.yaml").exists()
+
+
+def test_check_ends_at_once_without_a_link(tmp_path: Path, capsys) -> None:
+    # A port taken: the link's error at once, exit 1 (it waited for frames 10 s more).
+    profile = _quick_profile(tmp_path)
+    n = free_instance()
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:
+        taken.bind(("0.0.0.0", 14540 + n))
+        start = time.monotonic()
+        assert check_main(["--profile", str(profile), "--instance", str(n)]) == 1
+        assert time.monotonic() - start < 2.0
+    report = _last_json(capsys)
+    assert "in use" in report["link"]["error"] and not report["camera"]["found"]
+    # No autopilot: one connect timeout (0.5 s here), not one more waiting for frames.
+    start = time.monotonic()
+    assert check_main(["--profile", str(profile), "--instance", str(n)]) == 1
+    assert time.monotonic() - start < 3.0
+    assert "HEARTBEAT" in _last_json(capsys)["link"]["error"]
 
 
 def test_bad_profile_exits_2(tmp_path: Path, capsys) -> None:
