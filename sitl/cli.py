@@ -68,7 +68,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--speed", type=float, default=1.0, help="x real time (inf: as fast as possible)"
     )
-    p.add_argument("--instance", type=int, default=0, help="offset added to ports and system id")
+    p.add_argument(
+        "--instance",
+        type=int,
+        default=0,
+        help="offset added to ports (not the GCS's 14550) and system id",
+    )
     p.add_argument("--truth-log", type=Path, help="write the ground-truth CSV here")
     p.add_argument("--truth-rate", type=float, default=50.0, help="truth log rows per sim second")
     p.add_argument("--signing-key", type=Path, help="MAVLink 2 signing: drop unsigned input")

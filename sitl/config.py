@@ -154,7 +154,8 @@ class CameraConfig:
 
 @dataclass(frozen=True)
 class MavlinkConfig:
-    """UDP links with PX4's conventions; ``--instance N`` adds N to every port and system id."""
+    """UDP links with PX4's conventions; ``--instance N`` adds N to the system id and to every
+    port but ``gcs_remote``'s: every instance's GCS link sends there, as PX4's do."""
 
     system_id: int = field(default=1, metadata=check(lambda v: 1 <= v <= 250, "must be in 1..250"))
     api_local_port: int = 14580

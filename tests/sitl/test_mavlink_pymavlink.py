@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 import random
 import socket
@@ -298,3 +299,38 @@ def test_messages_not_for_the_autopilot_are_forwarded_to_the_gcs(hover):
         assert seen == {"STATUSTEXT", "NAMED_VALUE_FLOAT"}
     finally:
         gcs.close()
+
+
+def test_the_gcs_link_of_instance_n_sends_to_14550_and_answers_on_18570_plus_n(hover):
+    # As PX4: every instance's GCS link sends to 14550, so one ground station on that port
+    # sees every vehicle; the GCS link's own port, 18570 + N, reaches one of them.
+    sitl, _ = hover
+    assert sitl.instance != 0
+    gcs_port = 18570 + sitl.instance
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as listener:
+        try:
+            listener.bind(("127.0.0.1", 14550))
+        except OSError as exc:
+            pytest.skip(f"port 14550 is taken on this machine ({exc.strerror})")
+        listener.settimeout(0.5)
+        parser = mavlink.MAVLink(None)
+        parser.robust_parsing = True
+        heartbeat = None
+        deadline = time.monotonic() + 5
+        while heartbeat is None and time.monotonic() < deadline:
+            with contextlib.suppress(TimeoutError):
+                data, (_, port) = listener.recvfrom(4096)
+                for msg in parser.parse_buffer(data) or []:  # other SITLs may send here too
+                    if port == gcs_port and msg.get_type() == "HEARTBEAT":
+                        heartbeat = msg
+        assert heartbeat is not None, f"no HEARTBEAT on 14550 from port {gcs_port}"
+        assert heartbeat.get_srcSystem() == sitl.system_id
+    from pymavlink import mavutil
+
+    one = mavutil.mavlink_connection(f"udpout:127.0.0.1:{gcs_port}", source_system=255)
+    try:
+        one.mav.heartbeat_send(6, 8, 0, 0, 0)
+        msg = one.recv_match(type="HEARTBEAT", blocking=True, timeout=5)
+        assert msg is not None and msg.get_srcSystem() == sitl.system_id
+    finally:
+        one.close()
