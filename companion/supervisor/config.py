@@ -22,6 +22,10 @@ class SupervisorConfig:
     An engagement on a frame captured before it whose target is lost before a later frame
     shows it searches too (once: a loss after the search holds, as mid-servo).
     0 disables it: the engagement holds where it is, as a target lost mid-servo always does.
+
+    ``step_timeout_s``: how long a step waits for the vehicle: arming or the takeoff not done
+    in it, or OFFBOARD not granted ``prime_s`` + it after priming began, gives up (exit 1); a
+    hand-back or landing not confirmed in it ends the run anyway.
     """
 
     auto: bool = False
