@@ -32,6 +32,7 @@ from companion.vision.geometry import rot_z
 from companion.vision.moments import desired_camera_position
 
 DPI = 110
+BOUND_STYLES = (("tab:red", "--"), ("tab:purple", "-."))  # the controller's, a judged one
 
 
 @dataclass(frozen=True)
@@ -40,7 +41,10 @@ class PlotContext:
 
     ``target_points_m`` (N, 3) NED (m); ``desired_height_m`` z* (m); ``desired_yaw_rad``;
     ``camera`` the camera model (its binning is the flight log's pixel grid); ``x_max`` (7)
-    and ``u_max`` (4) the state and input bounds drawn as dashed lines.
+    and ``u_max`` (4) the controller's state and input bounds drawn as dashed lines;
+    ``v_judged`` (3, m/s, V) a velocity bound the flight is judged against, drawn beside the
+    controller's own when they differ (the SITL profile plans within 0.45 m/s, its flights
+    are judged against the paper's 0.5).
     """
 
     target_points_m: tuple[tuple[float, float, float], ...]
@@ -49,16 +53,19 @@ class PlotContext:
     camera: CameraModel
     x_max: tuple[float, ...] | None = None
     u_max: tuple[float, ...] | None = None
+    v_judged: tuple[float, ...] | None = None
 
 
 @dataclass(frozen=True)
 class WrittenPlot:
     """One PNG written: its path, title and the (x, y[, z]) labels of each of its axes, top to
-    bottom (stacked panels share the x axis, labelled on the bottom one only)."""
+    bottom (stacked panels share the x axis, labelled on the bottom one only), and the
+    entries of each axis's legend."""
 
     path: Path
     title: str
     labels: tuple[tuple[str, ...], ...]
+    legends: tuple[tuple[str, ...], ...] = ()
 
 
 def context_from_profile(path: str | Path) -> PlotContext:
@@ -147,7 +154,10 @@ class _Writer:
 
     def save(self, fig: plt.Figure, name: str, title: str) -> None:
         labels = []
+        legends = []
         for ax in fig.axes:
+            legend = ax.get_legend()
+            legends.append(tuple(t.get_text() for t in legend.get_texts()) if legend else ())
             xyz = [ax.get_xlabel(), ax.get_ylabel()]
             if hasattr(ax, "get_zlabel"):
                 xyz.append(ax.get_zlabel())
@@ -157,7 +167,7 @@ class _Writer:
         fig.tight_layout()
         fig.savefig(path, dpi=DPI)
         plt.close(fig)
-        self.written.append(WrittenPlot(path, title, tuple(labels)))
+        self.written.append(WrittenPlot(path, title, tuple(labels), tuple(legends)))
 
 
 def _draw_tracks(ax: plt.Axes, tracks: np.ndarray, ctx: PlotContext | None) -> None:
@@ -252,21 +262,36 @@ def _series(
     rows: list[dict[str, str]],
     name: str,
     title: str,
-    panels: Sequence[tuple[str, str, float | None, float | None]],
+    panels: Sequence[tuple[str, str, float | None, Sequence[tuple[float | None, str]]]],
 ) -> None:
-    """One stacked subplot per (column, label, reference, bound)."""
+    """One stacked subplot per (column, label, reference, bounds): each bound (value, label)
+    drawn at +-value, labelled in a legend when there are several."""
     fig, axes = plt.subplots(len(panels), 1, figsize=(6.4, 1.5 + 1.3 * len(panels)), sharex=True)
-    for ax, (col, label, ref, bound) in zip(np.atleast_1d(axes), panels, strict=True):
+    for ax, (col, label, ref, bounds) in zip(np.atleast_1d(axes), panels, strict=True):
         ax.plot(t, column(rows, col), lw=1.3)
         if ref is not None:
             ax.axhline(ref, color="tab:green", ls=":", lw=1)
-        if bound is not None:
-            for b in (-bound, bound):
-                ax.axhline(b, color="tab:red", ls="--", lw=0.8)
+        drawn = [(v, what) for v, what in bounds if v is not None]
+        for (bound, what), (colour, style) in zip(drawn, BOUND_STYLES, strict=False):
+            ax.axhline(bound, color=colour, ls=style, lw=0.8, label=what)
+            ax.axhline(-bound, color=colour, ls=style, lw=0.8)
+        if len(drawn) > 1:
+            ax.legend(loc="best", fontsize=7)
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
     np.atleast_1d(axes)[-1].set_xlabel("time since servo start (s)")
     w.save(fig, name, title)
+
+
+def _velocity_bounds(
+    controller: float | None, judged: float | None
+) -> list[tuple[float | None, str]]:
+    """The controller's velocity bound and, when it differs, the one the flight is judged
+    against, each labelled with its value."""
+    if judged is None or judged == controller:
+        return [(controller, "bound")]
+    mine = f"controller bound {controller:g}" if controller is not None else ""
+    return [(controller, mine), (judged, f"judged bound {judged:g}")]
 
 
 def _attitude(w: _Writer, t: np.ndarray, rows: list[dict[str, str]]) -> None:
@@ -312,6 +337,7 @@ def write_plots(
     _path_3d(w, rows, truth, (float(t_abs[0]), float(t_abs[-1])), context)
     xm = context.x_max if context is not None and context.x_max is not None else (None,) * 7
     um = context.u_max if context is not None and context.u_max is not None else (None,) * 4
+    vj = context.v_judged if context is not None and context.v_judged is not None else (None,) * 3
     s_ref = (0.0, 0.0, 1.0, 0.0)
     _series(
         w,
@@ -320,7 +346,7 @@ def write_plots(
         "features.png",
         "Image features s(t)",
         [
-            (f"s{i + 1}", lab, s_ref[i], xm[i])
+            (f"s{i + 1}", lab, s_ref[i], [(xm[i], "bound")])
             for i, lab in enumerate(("s1", "s2", "s3", "s4 (rad)"))
         ],
     )
@@ -330,7 +356,10 @@ def write_plots(
         rows,
         "velocity.png",
         "Velocity in V",
-        [(c, f"{c} (m/s)", 0.0, xm[4 + i]) for i, c in enumerate(("vx", "vy", "vz"))],
+        [
+            (c, f"{c} (m/s)", 0.0, _velocity_bounds(xm[4 + i], vj[i]))
+            for i, c in enumerate(("vx", "vy", "vz"))
+        ],
     )
     _series(
         w,
@@ -339,7 +368,7 @@ def write_plots(
         "inputs.png",
         "NMPC input u(t)",
         [
-            (f"u{i + 1}", lab, None, um[i])
+            (f"u{i + 1}", lab, None, [(um[i], "bound")])
             for i, lab in enumerate(("h1 (m/s²)", "h2 (m/s²)", "h3 (m/s²)", "yaw rate (rad/s)"))
         ],
     )

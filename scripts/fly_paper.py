@@ -20,6 +20,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from flightlib import ROOT, fly
 from plots import write_plots
 
+MARGIN_LEGEND = (
+    "  (margin: bound - |value| over the servo, the states' true values against the paper's"
+    " bounds;\n   below 0 is a violation, 0 an input on its bound: the NMPC may use the whole"
+    " of U)"
+)
+
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -52,6 +58,7 @@ def main() -> int:
         print(f"{'min margin to bound ' + name:<34} {m:.4f}")
     for name, m in v.min_input_margin_by.items():
         print(f"{'min margin to bound ' + name:<34} {m:.4f}")
+    print(MARGIN_LEGEND)
     print(
         f"{'target always in view (truth)':<34} {v.target_always_in_view} "
         f"(closest to the edge: {v.min_edge_px:.1f} px)"

@@ -52,6 +52,20 @@ def test_every_axis_is_labelled(written) -> None:
         assert p.labels[-1][0].strip(), p.labels  # the (shared) x axis, on the bottom panel
 
 
+def test_the_demo_draws_the_controller_and_the_judged_velocity_bounds(tmp_path: Path) -> None:
+    # The SITL profile plans within 0.45 m/s (0.43 vertically); its flights are judged against
+    # the paper's 0.5: velocity.png labels both, the other figures draw one bound unlabelled.
+    from plots import demo_context
+
+    written = {p.path.stem: p for p in write_plots(FLIGHT, tmp_path, TRUTH, demo_context())}
+    assert written["velocity"].legends == (
+        ("controller bound 0.45", "judged bound 0.5"),
+        ("controller bound 0.45", "judged bound 0.5"),
+        ("controller bound 0.43", "judged bound 0.5"),
+    )
+    assert all(legend == () for legend in written["inputs"].legends)
+
+
 def test_path_uses_the_truth_log(written) -> None:
     path = next(p for p in written if p.path.stem == "path_3d")
     assert "ground truth" in path.title
