@@ -311,7 +311,7 @@ def _attitude(w: _Writer, t: np.ndarray, rows: list[dict[str, str]]) -> None:
     axes[2].set_ylabel("yaw rate (rad/s)")
     axes[2].grid(alpha=0.3)
     axes[2].set_xlabel("time since servo start (s)")
-    w.save(fig, "attitude.png", "Desired attitude (SPEC.md section 4) and measured attitude")
+    w.save(fig, "attitude.png", "Desired attitude (implied by h) and measured attitude")
 
 
 def write_plots(

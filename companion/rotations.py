@@ -1,5 +1,5 @@
-"""Attitude conventions of SPEC.md section 2, in one place: ZYX Euler, quaternions (w, x, y, z)
-rotating body FRD into NED."""
+"""Attitude conventions of docs/model.md section 1, in one place: ZYX Euler, quaternions
+(w, x, y, z) rotating body FRD into NED."""
 
 from __future__ import annotations
 

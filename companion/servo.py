@@ -50,9 +50,9 @@ def bridge_features(
     s: np.ndarray, dp_ned: np.ndarray, yaw_then: float, yaw_now: float, z_star: float
 ) -> np.ndarray:
     """Features ``s`` measured at yaw ``yaw_then`` (rad) brought to now, the vehicle having
-    moved ``dp_ned`` (m, NED) and turned to ``yaw_now`` since: exact kinematics of SPEC.md's
-    moments (s1, s2 = x_g^v / z*, s3 = height / z*, s4 = yaw offset), no model and no input
-    history, so a frame 0.1 s old costs nothing but the estimate's own error."""
+    moved ``dp_ned`` (m, NED) and turned to ``yaw_now`` since: exact kinematics of the moments
+    (docs/model.md section 3: s1, s2 = x_g^v / z*, s3 = height / z*, s4 = yaw offset), no input
+    history and no model, so a frame 0.1 s old costs nothing but the estimate's own error."""
     s = np.asarray(s, dtype=float)
     dp = np.asarray(dp_ned, dtype=float)
     to_target = rz(yaw_then)[:2, :2] @ (s[:2] * z_star) - dp[:2]  # NED, vehicle -> target
@@ -71,7 +71,7 @@ def measured_accel_v(
     q: tuple[float, float, float, float], yaw: float, thrust_per_mass: float
 ) -> np.ndarray:
     """h (m/s^2, V) the vehicle's attitude ``q`` produces now at collective ``thrust_per_mass``:
-    ``g e3 - Rz(psi)^T R(q) e3 T/m`` (SPEC.md section 4)."""
+    ``g e3 - Rz(psi)^T R(q) e3 T/m`` (docs/model.md section 4)."""
     w, x, y, z = q
     bz = np.array([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)])
     return np.array([0.0, 0.0, G]) - (rz(yaw).T @ bz) * thrust_per_mass
@@ -248,7 +248,7 @@ def setpoint_for(
     hover_thrust: float,
     v_max: np.ndarray | None = None,
 ) -> Setpoint:
-    """The link setpoint of NMPC input u = (h (m/s^2, V), psidot (rad/s)) (SPEC.md section 4);
+    """The link setpoint of NMPC input u = (h (m/s^2, V), psidot (rad/s)) (docs/model.md section 5);
     ``v_max`` (m/s, V) caps a velocity target (:func:`velocity_target`)."""
     h, psidot = np.asarray(u[:3], dtype=float), float(u[3])
     if mode == "attitude":

@@ -1,7 +1,7 @@
 # Hardware profile: an ArduCopter quadrotor (GUIDED mode) with a companion computer on
-# SERIAL2 and a downward IP camera streaming RTSP, tuned as the paper's experiment (SPEC.md
-# section 6). Same keys as config/px4-hardware.yaml, documented in README.md ("Hardware
-# profiles"); only the link, the camera source and the autopilot's parameters differ.
+# SERIAL2 and a downward IP camera streaming RTSP, tuned as the paper's experiment
+# (docs/model.md section 8). Same keys as config/px4-hardware.yaml, documented in README.md
+# ("Hardware profiles"); only the link, the camera source and the autopilot's parameters differ.
 # Bench test first, propellers off:  companion check --profile config/ardupilot-hardware.yaml
 # Teach the desired pose:            companion teach --profile config/ardupilot-hardware.yaml
 
@@ -49,7 +49,7 @@ vision:                         # pixel sizes are in delivered (binned) pixels
     history_s: 2.0
     max_extrapolation_s: 0.05
 
-control:                        # the paper's experiment tuning (SPEC.md section 6)
+control:                        # the paper's experiment tuning (docs/model.md section 8)
   design_file: design/ardupilot-hardware.json   # companion design --profile config/ardupilot-hardware.yaml --out config/design/ardupilot-hardware.json
   horizon_s: 0.4                # T
   delta_s: 0.1                  # delta

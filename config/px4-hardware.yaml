@@ -1,5 +1,5 @@
 # Hardware profile: a PX4 quadrotor with a companion computer (Raspberry Pi class) on TELEM2
-# and a downward camera, tuned as the paper's experiment (SPEC.md section 6). Every key is
+# and a downward camera, tuned as the paper's experiment (docs/model.md section 8). Every key is
 # documented in README.md ("Hardware profiles"). Values marked CALIBRATE come from your rig.
 # Bench test first, propellers off:  companion check --profile config/px4-hardware.yaml
 # Teach the desired pose:            companion teach --profile config/px4-hardware.yaml
@@ -47,7 +47,7 @@ vision:                         # pixel sizes are in delivered (binned) pixels
     history_s: 2.0
     max_extrapolation_s: 0.05
 
-control:                        # the paper's experiment tuning (SPEC.md section 6)
+control:                        # the paper's experiment tuning (docs/model.md section 8)
   design_file: design/px4-hardware.json   # companion design --profile config/px4-hardware.yaml --out config/design/px4-hardware.json
   horizon_s: 0.4                # T
   delta_s: 0.1                  # delta

@@ -1,4 +1,4 @@
-# SITL profile: the paper's simulation (SPEC.md section 6) flown against the bundled SITL.
+# SITL profile: the paper's simulation (docs/model.md section 8) flown against the bundled SITL.
 # `sitl --profile config/sitl.yaml` reads only the `sitl:` section (the world);
 # `companion run --profile config/sitl.yaml` reads everything else (the companion's belief).
 # YAML anchors keep the camera and target the same on both sides, as a calibrated rig would.

@@ -27,7 +27,7 @@ from companion.check import main as check_main
 from companion.plot import context_from_profile, write_plots
 from companion.teach import main as teach_main
 
-A_STAR = 3.2144e-6  # SPEC.md section 3
+A_STAR = 3.2144e-6  # docs/model.md section 3
 DATA = ROOT / "tests" / "tools" / "data"
 
 
@@ -88,7 +88,7 @@ def main() -> int:
     sampled = f"check wall s ({out['check_sampled_s']} s sampling)"
     print(f"{sampled:<34} {out['check_wall_s']:.3f}  ok={out['check_ok']}")
     print(
-        f"{'teach frames':>12} {'wall s':>8} {'a*/a*_spec - 1':>15} "
+        f"{'teach frames':>12} {'wall s':>8} {'a*/a*_geom - 1':>15} "
         f"{'std(a)/a*':>10} {'max std(s)':>11}"
     )
     for frames, r in out["teach"].items():

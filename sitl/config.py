@@ -17,7 +17,7 @@ from sitl.schema import ProfileError, build, check, non_negative, positive
 
 @dataclass(frozen=True)
 class VehicleConfig:
-    """Rigid-body quadrotor of SPEC.md eq. (1) with four rotors in X configuration."""
+    """Rigid-body quadrotor of the paper's eq. (1) (docs/model.md section 2), four rotors in X."""
 
     mass_kg: float = field(default=1.2, metadata=positive())
     inertia_kg_m2: tuple[float, float, float] = (0.013, 0.013, 0.023)
@@ -113,7 +113,7 @@ class TargetConfig:
 
 @dataclass(frozen=True)
 class CameraConfig:
-    """Pinhole camera along body z (SPEC.md section 2), and how its frames leave the SITL.
+    """Pinhole camera along body z (docs/model.md section 1), and how its frames leave the SITL.
 
     Pixel (col, row) = (cx + u / pixel, cy + n / pixel) with u along camera x, n along y,
     and pixel = pixel_size_m * binning. The default principal point is the image centre.

@@ -1,6 +1,6 @@
 """Judge a flight from the SITL's ground truth (and the commands the companion logged).
 
-Independent of the companion's code on purpose: the true features come from SPEC.md's closed
+Independent of the companion's code on purpose: the true features come from the closed
 forms for points on the ground (s1 = x_g^v/z*, s2 = y_g^v/z*, s3 = z/z*, s4 = psi* - psi),
 not from the companion's image pipeline, so a bug there shows up here.
 """
@@ -16,7 +16,7 @@ import numpy as np
 
 from sitl.truthlog import read_truth_log
 
-# The paper's bounds (SPEC.md section 6): |s| <= (1, 1, 4, 3.14), |v| <= 0.5, |h| <= 2,
+# The paper's bounds (docs/model.md section 8): |s| <= (1, 1, 4, 3.14), |v| <= 0.5, |h| <= 2,
 # |psidot| <= 0.3.
 S_MAX = (1.0, 1.0, 4.0, 3.14)
 V_MAX = (0.5, 0.5, 0.5)

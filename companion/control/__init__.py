@@ -1,9 +1,9 @@
-"""Robust NMPC of the IBVS model (SPEC.md sections 4-6): model, offline design, solver, setpoints.
+"""Robust NMPC of the IBVS model: model, offline design, solver, setpoints (docs/model.md 4-7).
 
 Modules, one job each:
 
 - ``config``      -- the ``control:`` profile section as frozen dataclasses.
-- ``model``       -- f(x, u) of SPEC.md section 4, written once for numpy and CasADi; RK4.
+- ``model``       -- f(x, u) of docs/model.md section 4, written once for numpy and CasADi; RK4.
 - ``visibility``  -- target points in the *real* image, projected through the attitude implied
   by h (beyond the paper).
 - ``design``      -- the offline design of Remark 1 (K, P, eps, L, margins, conditions).

@@ -24,7 +24,7 @@ from companion.control.model import NU, NX, f_numpy
 
 Disturbance = Callable[[float, np.ndarray], np.ndarray]
 
-# The paper's printed s(0) at rest (SPEC.md section 3: pose (-1, -0.6, -3), yaw -0.174).
+# The paper's printed s(0) at rest (docs/model.md section 3: pose (-1, -0.6, -3), yaw -0.174).
 PAPER_S0 = np.array([0.881, 0.764, 3.0, 0.174, 0.0, 0.0, 0.0])
 
 

@@ -3,7 +3,7 @@
 Every bound is named for what it bounds: ``s_max`` (image moments, dimensionless), ``v_max``
 (velocity in V, m/s), ``h_max`` (the acceleration input h in V, m/s^2) and ``yaw_rate_max``
 (rad/s). The paper's ``umax = (0.3, 2, 2, 2)`` is ``yaw_rate_max: 0.3`` and ``h_max: [2, 2, 2]``
-(SPEC.md section 6).
+(docs/model.md sections 8 and 9).
 """
 
 from __future__ import annotations
@@ -60,7 +60,7 @@ class TerminalConfig:
     """Terminal constraint ``|x(T) - xr|_P <= eps``.
 
     ``penalty``: exact L1 penalty ``penalty_weight * max(0, |x_N - xr|_P^2 - eps^2)`` (the hard
-    form is infeasible from the paper's s(0) at T = 0.4 s, SPEC.md section 5); ``hard``: the
+    form is infeasible from the paper's s(0) at T = 0.4 s, docs/model.md section 9); ``hard``: the
     constraint itself; ``off``: neither (the paper's experiment).
     """
 

@@ -16,7 +16,7 @@ What is computed (and how):
   margin. df/dx is affine in u and independent of x here, so the maximum is attained at a
   vertex; the samples check that claim rather than rely on it.
 - margins: ``r_k = (w_P / L)(e^{L k delta} - 1)``, ``w_P = w_bar sqrt(lmax(P))``, and the
-  tightened box ``bound_k,i = xmax_i - r_k sqrt((P^-1)_ii)`` (SPEC.md section 5).
+  tightened box ``bound_k,i = xmax_i - r_k sqrt((P^-1)_ii)`` (docs/model.md section 6).
 - eps_bar: ``2 lmax(P) sqrt(lmax(P)) w_bar / lmin(Q_bar)`` (Theorem 2).
 - the conditions (12a), (12b), (12c) and (15) as inequalities ``lhs <= rhs`` with their slack.
 """

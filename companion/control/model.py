@@ -1,4 +1,4 @@
-"""The IBVS model f(x, u) of SPEC.md section 4, written once for numpy and CasADi.
+"""The IBVS model f(x, u) of docs/model.md section 4, written once for numpy and CasADi.
 
 State ``x = (s1, s2, s3, s4, vx, vy, vz)``: image moments of the virtual camera plane
 (dimensionless) and the velocity in the virtual camera frame V (m/s). Input
@@ -20,7 +20,7 @@ import numpy as np
 
 NX = 7
 NU = 4
-G = 9.8  # m/s^2, SPEC.md section 2
+G = 9.8  # m/s^2, docs/model.md section 1
 
 X_REF = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0])
 U_REF = np.zeros(NU)

@@ -1,4 +1,4 @@
-"""NMPC output (h, psidot) -> autopilot setpoints (SPEC.md section 4), and their inverses.
+"""NMPC output (h, psidot) -> autopilot setpoints (docs/model.md section 5), and their inverses.
 
 ``h`` (m/s^2) is in the virtual camera frame V (yaw of the vehicle, no roll/pitch):
 ``h = g e3 - R_VC e3 T/m``, the acceleration of the vehicle in V. ``psi`` is the current yaw
@@ -15,7 +15,7 @@ import numpy as np
 
 from companion.rotations import quat_from_euler
 
-G = 9.8  # m/s^2, SPEC.md section 2
+G = 9.8  # m/s^2, docs/model.md section 1
 
 
 @dataclass(frozen=True)

@@ -6,7 +6,7 @@ vehicle. Given a predicted state x (s dimensionless, V frame) and input u (h in 
 1. target geometry implied by s: the centroid relative to the camera in V is
    ``(s1 z*, s2 z*, s3 z*)`` (m) and the target is turned by ``s4 - s4*`` from its pose at the
    desired yaw, so point k is at ``c + Rz(s4 - s4*) d_k`` (V, m);
-2. attitude implied by h (SPEC.md section 4 mapping): the body z axis in V is
+2. attitude implied by h (docs/model.md section 5): the body z axis in V is
    ``R_VC e3 = (g e3 - h) / (T/m)``, i.e. ``sin(phi) = h2/(T/m)`` and ``tan(theta) = h1/(h3 - g)``;
 3. the camera frame C (FRD) sees ``p^c = R_VC^T p^v`` and the pixel is
    ``col = cx + f x^c/z^c``, ``row = cy + f y^c/z^c`` (f in px).

@@ -3,10 +3,10 @@
 Thrust semantics (the choice made here): ArduCopter reads SET_ATTITUDE_TARGET thrust in
 GUIDED_NOGPS as a climb-rate command (0.5 = hold altitude, 0..1 -> -WPNAV_SPEED_DN..
 +WPNAV_SPEED_UP) unless GUID_OPTIONS bit 3 (8) is set, when it is normalized collective thrust.
-The companion's NMPC computes normalized thrust (hover at the hover thrust, SPEC.md), so on
-connect the link sets bit 3 (keeping every other bit) and reads it back; an attitude OFFBOARD
-is refused if it could not, rather than flying thrust as a climb rate. Velocity output
-(GUIDED) does not depend on the bit.
+The companion's NMPC computes normalized thrust (hover at the hover thrust, docs/model.md
+section 5), so on connect the link sets bit 3 (keeping every other bit) and reads it back; an
+attitude OFFBOARD is refused if it could not, rather than flying thrust as a climb rate.
+Velocity output (GUIDED) does not depend on the bit.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Vision: camera frames and attitude history -> feature vector s (SPEC.md section 3).
+"""Vision: camera frames and attitude history -> feature vector s (docs/model.md section 3).
 
 Modules, one job each: ``config`` (profile sections), ``frame`` (Frame, source interface),
 ``frame_protocol``/``sitl_source``/``video_source``/``sources`` (frame sources), ``detector``

@@ -1,4 +1,4 @@
-"""Pixels to the metric image plane and rays (pure functions, SPEC.md sections 2-3).
+"""Pixels to the metric image plane and rays (pure functions, docs/model.md sections 1 and 3).
 
 Pixel (col, row) relates to the metric image plane (u, n) (m, u along camera x, n along
 camera y) by ``col = cx + u / pixel``, ``row = cy + n / pixel`` with ``pixel`` the binned

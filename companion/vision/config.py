@@ -19,7 +19,7 @@ from companion.schema import ProfileError, build, check, non_negative, positive,
 
 @dataclass(frozen=True)
 class CameraModel:
-    """Pinhole camera of SPEC.md section 2 (profile section ``camera``).
+    """Pinhole camera of docs/model.md section 1 (profile section ``camera``).
 
     ``focal_length_m`` is lambda (m). Give either ``pixel_size_m`` (m, square, unbinned) or
     ``focal_length_px`` (px at ``binning``). ``sensor_px`` is the full (unbinned) resolution

@@ -4,7 +4,7 @@ Segmentation is a threshold and outer contours. Each accepted blob's centre is t
 centroid of its coverage estimated against the local background (a plane fitted to the
 pixels around it), over the blob grown by one pixel so that the anti-aliased, blurred edge
 is weighed symmetrically. Background-relative weighting is what makes the centroid sub-pixel
-on textured ground (MEASURED.md: ten times better than raw intensity over a global level).
+on textured ground (measured: ten times better than raw intensity over a global level).
 
 With the region-of-interest path, only a window around each point of the last good
 detection is searched; any doubt in any window falls back to the whole frame. A frame

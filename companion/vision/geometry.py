@@ -1,4 +1,4 @@
-"""Rotations and quaternions of SPEC.md section 2 (pure numpy, no state).
+"""Rotations and quaternions of docs/model.md section 1 (pure numpy, no state).
 
 Conventions: ZYX Euler angles (roll phi, pitch theta, yaw psi, rad) with
 ``R_NB = Rz(psi) Ry(theta) Rx(phi)`` mapping FRD body vectors into NED; quaternions are

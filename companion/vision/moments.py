@@ -1,4 +1,4 @@
-"""Virtual-camera image moments: the feature vector s of SPEC.md section 3 (pure functions).
+"""Virtual-camera image moments: the feature vector s of docs/model.md section 3 (pure functions).
 
 Rays in the camera frame C are rotated into the virtual camera V (same origin and yaw as the
 camera, zero roll and pitch) and projected back onto V's metric image plane; the moments of
@@ -30,7 +30,8 @@ def project_to_virtual(rays_c: np.ndarray, R_VC: np.ndarray, lambda_m: float) ->
 def image_moments(points_m: np.ndarray) -> tuple[float, float, float, float, float]:
     """Centroid and second central moments of (N, 2) image points (m).
 
-    Returns ``(u_g, n_g, mu20, mu02, mu11)``: sums over points, not averages (SPEC.md).
+    Returns ``(u_g, n_g, mu20, mu02, mu11)``: the centroid, and central moments that are sums
+    over the points, not averages (docs/model.md section 3).
     """
     pts = np.asarray(points_m, dtype=float).reshape(-1, 2)
     centroid = pts.mean(axis=0)

@@ -1,4 +1,4 @@
-"""Frame + attitude history -> feature vector s (SPEC.md section 3), per frame.
+"""Frame + attitude history -> feature vector s (docs/model.md section 3), per frame.
 
 The only impure parts are the detector's region of interest and the s4 unwrapper, both
 owned by :class:`VisionPipeline`; :func:`features_from_points` is a pure function.

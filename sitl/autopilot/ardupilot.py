@@ -1,7 +1,7 @@
 """ArduCopter personality of the SITL autopilot: its mode numbers, GUIDED semantics, parameters.
 
 The flight machinery is the PX4-like :class:`~sitl.autopilot.autopilot.Autopilot`; this module
-only changes what ArduCopter does differently, as measured on ArduCopter SITL (MEASURED.md):
+only changes what ArduCopter does differently, as measured on ArduCopter SITL:
 
 - modes are ArduCopter's ``custom_mode`` numbers (:class:`CopterMode`); GUIDED and
   GUIDED_NOGPS drive the engine's offboard machinery, LOITER (and STABILIZE / ALT_HOLD, which

@@ -51,7 +51,7 @@ def euler_of(q: Quat) -> tuple[float, float, float]:
 
 
 def from_euler(roll: float, pitch: float, yaw: float) -> Quat:
-    """Quaternion of R = Rz(yaw) Ry(pitch) Rx(roll) (SPEC.md section 2)."""
+    """Quaternion of R = Rz(yaw) Ry(pitch) Rx(roll) (docs/model.md section 1)."""
     cr, sr = math.cos(0.5 * roll), math.sin(0.5 * roll)
     cp, sp = math.cos(0.5 * pitch), math.sin(0.5 * pitch)
     cy, sy = math.cos(0.5 * yaw), math.sin(0.5 * yaw)

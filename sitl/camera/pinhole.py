@@ -1,4 +1,4 @@
-"""Pinhole projection of NED points into the SITL camera (SPEC.md section 2).
+"""Pinhole projection of NED points into the SITL camera (docs/model.md section 1).
 
 The camera frame is the body frame, FRD, looking down along body z. A point ``p`` (NED, m)
 is ``zeta_c = R_NC^T (p - p_vehicle)`` in the camera, its metric image coordinates are
@@ -57,7 +57,7 @@ def rotation_body_to_ned(q_body_to_ned: Sequence[float]) -> np.ndarray:
 def quaternion_from_euler(roll: float, pitch: float, yaw: float) -> np.ndarray:
     """Quaternion ``(w, x, y, z)`` of ZYX Euler angles (rad).
 
-    ``R_NC = Rz(yaw) Ry(pitch) Rx(roll)`` (SPEC.md section 2).
+    ``R_NC = Rz(yaw) Ry(pitch) Rx(roll)`` (docs/model.md section 1).
     """
     cr, sr = np.cos(roll / 2), np.sin(roll / 2)
     cp, sp = np.cos(pitch / 2), np.sin(pitch / 2)

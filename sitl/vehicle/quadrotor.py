@@ -1,4 +1,5 @@
-"""Rigid-body quadrotor of SPEC.md eq. (1) with rotor lag, linear drag and ground contact.
+"""Rigid-body quadrotor of the paper's eq. (1) (docs/model.md section 2) with rotor lag, linear
+drag and ground contact.
 
 One physics step (the order of PX4 SIH): read the motor commands, evolve the rotor thrusts
 (first-order lag, solved exactly), integrate the rigid body with RK4 under the resulting
@@ -19,7 +20,7 @@ from collections.abc import Callable
 from sitl.config import VehicleConfig
 from sitl.vehicle.rotors import quad_x, wrench_rows
 
-G = 9.8  # m/s^2, SPEC.md section 2
+G = 9.8  # m/s^2, docs/model.md section 1
 
 
 class Quadrotor:
@@ -279,7 +280,7 @@ def _make_deriv(
     ) -> tuple[float, float, float, float, float, float, float, float, float, float]:
         """Time derivative of (v, q, omega) under thrust T (N) and torques (N m, FRD).
 
-        v' = g e3 + R (drag_b - T e3) / m + w        (SPEC eq. 1b plus linear drag)
+        v' = g e3 + R (drag_b - T e3) / m + w        (eq. 1b plus linear drag)
         q' = q (x) (0, omega) / 2                      (eq. 1c in quaternions)
         omega' = I^-1 (tau - omega x I omega)           (eq. 1d)
         """

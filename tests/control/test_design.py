@@ -91,7 +91,7 @@ def test_lipschitz_constant_bounds_fresh_samples_in_the_p_norm(design, profile) 
         worst = max(worst, np.linalg.norm(S @ df) / np.linalg.norm(S @ (x - y)))
     assert worst <= design.L
     assert pytest.approx(design.lipschitz_margin * design.L_sampled) == design.L
-    # The Euclidean constant is the paper's number; the P-norm one is larger (SPEC.md 5).
+    # The Euclidean constant is the paper's number; the P-norm one is larger (docs/model.md 9).
     assert design.L_euclidean == pytest.approx(1.08, abs=0.01)
     assert design.L_sampled > design.L_euclidean
 

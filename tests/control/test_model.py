@@ -1,4 +1,4 @@
-"""The CasADi and numpy forms of f(x, u) are one model (SPEC.md section 4)."""
+"""The CasADi and numpy forms of f(x, u) are one model (docs/model.md section 4)."""
 
 from __future__ import annotations
 

@@ -39,7 +39,7 @@ def test_first_solve_returns_everything(paper_nmpc) -> None:
     assert res.u.shape == (NU,) and res.x_pred.shape == (n + 1, 7) and res.u_pred.shape == (n, 4)
     np.testing.assert_allclose(res.x_pred[0], S0)
     assert res.iterations > 0 and 0 < res.solve_time_s < 1.0
-    # The terminal set cannot be reached from s(0) in T = 0.4 s (SPEC.md section 5).
+    # The terminal set cannot be reached from s(0) in T = 0.4 s (docs/model.md section 9).
     assert not res.in_terminal_set and not res.hard_terminal_ok
 
 
@@ -93,7 +93,7 @@ def test_disturbed_closed_loop_stays_in_x_and_u(paper_nmpc, paper_config, design
 def test_fallback_engages_on_an_infeasible_problem_and_the_loop_goes_on(
     paper_config, design
 ) -> None:
-    # The hard terminal constraint is infeasible from s(0) at T = 0.4 s (SPEC.md section 5).
+    # The hard terminal constraint is infeasible from s(0) at T = 0.4 s (docs/model.md section 9).
     hard = dataclasses.replace(
         paper_config, terminal=dataclasses.replace(paper_config.terminal, mode="hard")
     )

@@ -97,7 +97,7 @@ def test_soft_and_hard_rows_agree_where_the_hard_problem_is_feasible(soft_hard) 
         np.testing.assert_allclose(a.u_pred, b.u_pred, atol=1e-6)
         assert a.visibility_slack_px <= 1e-6
         active += _worst_row(hard, b.x_pred, b.u_pred) > -1e-6
-    # The comparison means something only if the rows bind: from s(0) they do (SPEC.md 5).
+    # The comparison means something only if the rows bind: from s(0) they do (docs/model.md 9).
     assert active >= 1
 
 
@@ -144,7 +144,7 @@ def test_a_late_start_near_the_edge_recovers_with_soft_rows_and_falls_back_with_
     profile, design
 ) -> None:
     # Features that arrive late: the vehicle is already moving away, the target near the edge
-    # of the window; the hard rows are infeasible at once (SPEC.md section 5, issue 5).
+    # of the window; the hard rows are infeasible at once (docs/model.md section 9).
     control, _ = profile
     x0 = S0 + np.array([0.1, 0.1, 0.0, 0.0, -0.4, -0.4, 0.0])
     geom = vis.image_geometry(control.visibility.camera, 0.0, 0.0)

@@ -153,7 +153,7 @@ def test_hold_helpers():
 # ------------------------------------------------------------------------------ modes
 def test_px4_modes_match_the_measured_custom_modes():
     px4 = Px4Modes()
-    measured = {  # MEASURED.md: real PX4 v1.16 HEARTBEATs
+    measured = {  # real PX4 v1.16 HEARTBEATs, as recorded
         FlightMode.OFFBOARD: 393216,
         FlightMode.POSITION: 196608,
         FlightMode.HOLD: 50593792,

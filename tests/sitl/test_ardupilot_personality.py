@@ -1,6 +1,6 @@
 """The SITL's ``--autopilot ardupilot`` personality over real UDP with plain pymavlink.
 
-ArduCopter's behaviour as measured on ArduCopter SITL (MEASURED.md): mode numbers in
+ArduCopter's behaviour as measured on ArduCopter SITL: mode numbers in
 custom_mode, takeoff only in GUIDED with param7 above home, GUIDED stopping (holding) after
 GUID_TIMEOUT without setpoints and staying GUIDED, GUIDED_NOGPS thrust as a climb rate unless
 GUID_OPTIONS bit 3 is set. The tests run in file order on one vehicle (a flight).

@@ -133,7 +133,7 @@ def step_response(samples: list[tuple[float, float]], final: float):
 
 
 def test_px4_custom_mode_encoding_matches_real_px4() -> None:
-    # values seen on a real PX4 (MEASURED.md)
+    # values seen on a real PX4
     assert Px4Mode.OFFBOARD.custom_mode == 393216
     assert Px4Mode.POSCTL.custom_mode == 196608
     assert Px4Mode.AUTO_LOITER.custom_mode == 50593792
@@ -260,7 +260,7 @@ def test_attitude_with_yaw_rate_feed_forward_turns_at_that_rate() -> None:
 
 
 def test_velocity_with_yaw_rate_turns_at_that_rate_while_tracking() -> None:
-    """The companion's velocity mode: NED velocity + acceleration + yaw rate (SPEC.md 4)."""
+    """The companion's velocity mode: NED velocity + acceleration + yaw rate (docs/model.md 5)."""
     f = Flight()
 
     def send():
@@ -303,7 +303,7 @@ def test_vertical_velocity_step_tracks() -> None:
 
 
 def test_acceleration_feed_forward_is_followed_with_only_the_inner_loop_lag() -> None:
-    """Velocity + acceleration setpoints as the companion sends them (SPEC.md section 4):
+    """Velocity + acceleration setpoints as the companion sends them (docs/model.md section 5):
     the vehicle's acceleration follows the commanded one, delayed only by attitude dynamics."""
     w = 2.0 * math.pi / 4.0
     amp = 0.8  # m/s^2
@@ -537,7 +537,7 @@ def test_offboard_loss_timeout_follows_the_parameter() -> None:
 
 
 def test_attitude_thrust_is_linear_in_collective_thrust_as_the_companion_assumes() -> None:
-    """SPEC.md section 4: thrust = hover_throttle * (T/m) / g. Tilted at that thrust, the
+    """docs/model.md section 5: thrust = hover_throttle * (T/m) / g. Tilted at that thrust, the
     vehicle holds altitude and accelerates by g tan(tilt) horizontally."""
     no_drag = dataclasses.replace(VehicleConfig(), linear_drag_n_s_m=(0.0, 0.0, 0.0))
     f = Flight(position=(0.0, 0.0, -20.0), vehicle=no_drag)

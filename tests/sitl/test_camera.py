@@ -132,7 +132,7 @@ def test_nadir_projection_is_the_pinhole_formula() -> None:
 
 
 def features(points_px: np.ndarray, cam: CameraConfig, roll: float, pitch: float) -> np.ndarray:
-    """SPEC.md section 3 moments (s1..s4) of pixel points seen with the given roll/pitch."""
+    """docs/model.md section 3 moments (s1..s4) of pixel points seen with the given roll/pitch."""
     fx, cx, cy, _, _ = intrinsics(cam)
     rays = np.column_stack(
         [(points_px[:, 0] - cx) / fx, (points_px[:, 1] - cy) / fx, np.ones(len(points_px))]
@@ -148,7 +148,8 @@ def features(points_px: np.ndarray, cam: CameraConfig, roll: float, pitch: float
 
 @pytest.mark.parametrize(("roll", "pitch"), [(0.0, 0.0), (0.2, -0.15), (-0.3, 0.3)])
 def test_projection_reproduces_the_papers_s0(roll: float, pitch: float) -> None:
-    """SPEC.md 3: pose (-1, -0.6, -3), yaw -0.174 gives s = (0.881, 0.764, 3, 0.174), any tilt."""
+    """docs/model.md section 3: pose (-1, -0.6, -3), yaw -0.174 gives
+    s = (0.881, 0.764, 3, 0.174), whatever the tilt."""
     q = quaternion_from_euler(roll, pitch, -0.174)
     px, _ = project_points(POINTS, (-1.0, -0.6, -3.0), q, QUIET)
     np.testing.assert_allclose(

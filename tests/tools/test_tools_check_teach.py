@@ -18,7 +18,7 @@ from companion.link.config import load_link_config
 from companion.profile import load_profile
 from companion.teach import main as teach_main
 
-A_STAR = 3.2144e-6  # SPEC.md section 3: a at the desired pose, lambda = 2.8 mm
+A_STAR = 3.2144e-6  # docs/model.md section 3: a at the desired pose, lambda = 2.8 mm
 
 pytestmark = pytest.mark.timeout(60)
 

@@ -101,7 +101,7 @@ def test_position_columns_of_the_log_are_used(tmp_path: Path) -> None:
 def test_desired_points_are_the_pinhole_projection_at_the_desired_pose() -> None:
     ctx = context_from_profile(PROFILE)
     got = desired_image_points(ctx)
-    # SPEC.md section 2: col = cx + u/pixel, u = lambda x/z; binned by 4: f = 500 px.
+    # docs/model.md section 1: col = cx + u/pixel, u = lambda x/z; binned by 4: f = 500 px.
     f = 2.8e-3 / 1.4e-6 / 4
     cx, cy = (648 - 1) / 2, (486 - 1) / 2
     want = np.array([[cx + f * x / 1.0, cy + f * y / 1.0] for x, y, _ in ctx.target_points_m])

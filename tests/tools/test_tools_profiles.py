@@ -33,7 +33,7 @@ def test_hardware_profile_loads_with_the_experiment_tuning(name: str, url: str, 
     assert p.vision.source.uri is not None and p.vision.source.uri.startswith(uri)
     assert p.control.output.mode == "velocity"
     assert p.supervisor.auto is False  # never arms or takes off by itself
-    # SPEC.md section 6, experiment (Parrot Bebop 2).
+    # docs/model.md section 8, experiment (Parrot Bebop 2).
     assert p.control.weights.q_diag == (200, 200, 200, 2, 10, 10, 10)
     assert p.control.weights.r_diag == (1, 1, 1, 1)
     assert tuple(p.control.bounds.x_max) == (2, 2, 5, 3.14, 0.5, 0.5, 0.5)

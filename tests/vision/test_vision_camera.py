@@ -93,5 +93,5 @@ def test_binning_of_image_sizes():
 
 
 def test_reference_matrix_matches_spec_convention():
-    # The test helper's R_NC and the companion's agree (both from SPEC.md section 2).
+    # The test helper's R_NC and the companion's agree (both from docs/model.md section 1).
     np.testing.assert_allclose(r_nc(0.1, -0.2, 0.3), euler_to_matrix(0.1, -0.2, 0.3), atol=1e-15)

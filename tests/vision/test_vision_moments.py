@@ -1,4 +1,4 @@
-"""The feature vector s of SPEC.md section 3: reference values and properties."""
+"""The feature vector s of docs/model.md section 3: reference values and properties."""
 
 from __future__ import annotations
 
@@ -40,7 +40,7 @@ def s_of_pose(position, roll=0.0, pitch=0.0, yaw=0.0, binning=4, points=PAPER_PO
 
 def test_a_star_of_the_paper_target():
     assert a_star_from_target(PAPER_POINTS, 1.0, LAMBDA) == pytest.approx(A_STAR, rel=1e-12)
-    # The paper's printed 3.572e-7 is a at 3 m (SPEC.md): a scales with 1/z^2.
+    # The paper's printed 3.572e-7 is a at 3 m (docs/model.md section 9): a scales with 1/z^2.
     assert a_star_from_target(PAPER_POINTS, 3.0, LAMBDA) == pytest.approx(3.572e-7, rel=1e-3)
     assert make_feature_model(CAMERA, TARGET, DesiredConfig()).a_star_m2 == pytest.approx(A_STAR)
 

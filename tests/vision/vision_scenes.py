@@ -1,6 +1,6 @@
 """Test scenes for the vision tests: an independent pinhole projection and rendered frames.
 
-The projection here is written from SPEC.md section 2 directly, not with the companion's
+The projection here is written from docs/model.md section 1 directly, not with the companion's
 functions, so that a convention error in the companion cannot cancel out in the tests.
 """
 
