@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import itertools
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -34,23 +35,34 @@ def vision_for_instance(vision: VisionConfig, n: int) -> VisionConfig:
     return vision
 
 
-MIN_SAMPLES = 2  # arrivals of a stream for a rate: one period between the first and the last
+MIN_SAMPLES = 2  # messages of a stream for a rate: one period between the first and the last
+
+
+def autopilot_stamp_s(msg: Any) -> float | None:
+    """The autopilot's own time of a message (s): its ``time_boot_ms`` or ``time_usec``; None
+    when it carries neither (HEARTBEAT) or leaves it 0."""
+    for name, scale in (("time_boot_ms", 1e-3), ("time_usec", 1e-6)):
+        value = getattr(msg, name, None)
+        if value:
+            return float(value) * scale
+    return None
 
 
 class CountingLink(MavlinkLink):
-    """A :class:`MavlinkLink` that also records when each of the autopilot's messages
-    arrived, by type, so a bench check can report the rate of each stream."""
+    """A :class:`MavlinkLink` that also records each of the autopilot's messages by type
+    (arrival, local s; its own stamp, s), so a bench check can report the rate of each
+    stream."""
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
-        self.arrivals: dict[str, list[float]] = {}  # local s
+        self.arrivals: dict[str, list[tuple[float, float | None]]] = {}
 
     def _dispatch(self, msg: Any, now: float, addr: Any) -> None:
         if (msg.get_srcSystem(), msg.get_srcComponent()) == (
             self.cfg.target_system,
             self.cfg.target_component,
         ):
-            self.arrivals.setdefault(msg.get_type(), []).append(now)
+            self.arrivals.setdefault(msg.get_type(), []).append((now, autopilot_stamp_s(msg)))
         super()._dispatch(msg, now, addr)
 
     def mark(self) -> float:
@@ -58,19 +70,25 @@ class CountingLink(MavlinkLink):
         return time.monotonic()
 
     def rates_since(self, mark: float) -> dict[str, float | None]:
-        """Messages per second of the AUTOPILOT's clock (local seconds when its rate is
-        unknown), by type, of the messages that arrived since ``mark``: (n - 1) over the time
-        from the first arrival to the last, which does not depend on where the window's edges
-        fall (n over the window does: 0.5 Hz for a 1 Hz stream in 2 s). None for a type that
-        arrived fewer than MIN_SAMPLES times (too few samples for a rate)."""
+        """Messages per second of the AUTOPILOT's clock, by type, of those that arrived since
+        ``mark``: (n - 1) over the time from the first to the last, which does not depend on
+        where the window's edges fall (n over the window does: 0.5 Hz for a 1 Hz stream in
+        2 s). The time is the messages' own stamps when each has a later one than the last,
+        so that a busy host's late reads do not bunch them; else their arrival, scaled by
+        the autopilot clock's rate (local seconds while it is unknown). None for a type
+        seen fewer than MIN_SAMPLES times (too few samples for a rate)."""
         per_local_s = self.clock.rate if self.clock.rate_known else 1.0
         out: dict[str, float | None] = {}
         for name in sorted(self.arrivals):
-            t = [s for s in self.arrivals[name] if s >= mark]
-            if not t:
+            seen = [(t, stamp) for t, stamp in self.arrivals[name] if t >= mark]
+            if not seen:
                 continue
-            span = (t[-1] - t[0]) * per_local_s
-            out[name] = (len(t) - 1) / span if len(t) >= MIN_SAMPLES and span > 0 else None
+            stamps = [stamp for _, stamp in seen]
+            if None not in stamps and all(b > a for a, b in itertools.pairwise(stamps)):
+                span = stamps[-1] - stamps[0]  # type: ignore[operator]
+            else:
+                span = (seen[-1][0] - seen[0][0]) * per_local_s
+            out[name] = (len(seen) - 1) / span if len(seen) >= MIN_SAMPLES and span > 0 else None
         return out
 
 
