@@ -245,7 +245,8 @@ def main(argv: list[str]) -> int:
     args = parse_tool_args(_parser(), argv)
     if isinstance(args, int):
         return args
-    if not 0 <= args.instance <= 200 or (args.duration or 1) <= 0 or args.timeout <= 0:
+    bad_duration = args.duration is not None and args.duration <= 0
+    if not 0 <= args.instance <= 200 or bad_duration or args.timeout <= 0:
         print(
             "companion check: --instance in 0..200, --duration and --timeout > 0", file=sys.stderr
         )

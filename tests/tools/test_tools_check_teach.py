@@ -124,6 +124,7 @@ def test_bad_profile_exits_2(tmp_path: Path, capsys) -> None:
     bad.write_text(yaml.safe_dump(doc))
     assert check_main(["--profile", str(bad)]) == 2
     assert "desired.height_m" in capsys.readouterr().err
+    assert check_main(["--profile", str(PROFILE), "--duration", "0"]) == 2
     assert teach_main(["--profile", str(bad)]) == 2
     assert "desired.height_m" in capsys.readouterr().err
 
