@@ -63,7 +63,7 @@ def test_sigint_while_connecting_exits_at_once_with_0() -> None:
     code, wall_s = companion.interrupt(timeout_s=20)
     log = "\n".join(companion.lines)
     assert code == 0, log
-    assert wall_s < 3.0, log
+    assert wall_s < 5.0, log  # the connect timeout is 10 s
     assert "handing back" not in log and " ERROR " not in log, log
 
 

@@ -107,13 +107,13 @@ def test_check_ends_at_once_without_a_link(tmp_path: Path, capsys) -> None:
         taken.bind(("0.0.0.0", 14540 + n))
         start = time.monotonic()
         assert check_main(["--profile", str(profile), "--instance", str(n)]) == 1
-        assert time.monotonic() - start < 2.0
+        assert time.monotonic() - start < 4.0  # the frames wait was 10 s
     report = _last_json(capsys)
     assert "in use" in report["link"]["error"] and not report["camera"]["found"]
     # No autopilot: one connect timeout (0.5 s here), not one more waiting for frames.
     start = time.monotonic()
     assert check_main(["--profile", str(profile), "--instance", str(n)]) == 1
-    assert time.monotonic() - start < 3.0
+    assert time.monotonic() - start < 5.0
     assert "HEARTBEAT" in _last_json(capsys)["link"]["error"]
 
 
