@@ -1,8 +1,9 @@
 """``companion run --profile P [--instance N] [--log-dir DIR]``: the servo daemon.
 
 Exit codes: 0 when the supervisor finished normally (or after SIGINT/SIGTERM, having held and
-handed the vehicle back), 1 when something failed at run time (link, camera, a refused
-command), 2 for a bad profile or option (the message names the key).
+handed the vehicle back, or at once when the link had not connected yet), 1 when something
+failed at run time (link, camera, a refused command), 2 for a bad profile or option (the
+message names the key).
 """
 
 from __future__ import annotations
@@ -48,4 +49,8 @@ def main(argv: list[str]) -> int:
     # telemetry: with CPython's default 5 ms GIL switch interval a worker that wants the GIL
     # back can wait that long, several times per frame. 0.5 ms bounds each wait.
     sys.setswitchinterval(SWITCH_INTERVAL_S)
-    return asyncio.run(run_companion(profile, args.instance, args.log_dir))
+    try:
+        return asyncio.run(run_companion(profile, args.instance, args.log_dir))
+    except ProfileError as exc:  # raised building the link or the pipeline: nothing started
+        print(f"companion: {exc}", file=sys.stderr)
+        return 2

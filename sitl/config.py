@@ -22,7 +22,7 @@ def _is_host_port(text: str) -> bool:
 
 @dataclass(frozen=True)
 class VehicleConfig:
-    """Rigid-body quadrotor of SPEC.md eq. (1) with four rotors in X configuration."""
+    """Rigid-body quadrotor of the paper's eq. (1) (docs/model.md section 2), four rotors in X."""
 
     mass_kg: float = field(default=1.2, metadata=positive())
     inertia_kg_m2: tuple[float, float, float] = (0.013, 0.013, 0.023)
@@ -118,7 +118,7 @@ class TargetConfig:
 
 @dataclass(frozen=True)
 class CameraConfig:
-    """Pinhole camera along body z (SPEC.md section 2), and how its frames leave the SITL.
+    """Pinhole camera along body z (docs/model.md section 1), and how its frames leave the SITL.
 
     Pixel (col, row) = (cx + u / pixel, cy + n / pixel) with u along camera x, n along y,
     and pixel = pixel_size_m * binning. The default principal point is the image centre.
@@ -159,7 +159,8 @@ class CameraConfig:
 
 @dataclass(frozen=True)
 class MavlinkConfig:
-    """UDP links with PX4's conventions; ``--instance N`` adds N to every port and system id."""
+    """UDP links with PX4's conventions; ``--instance N`` adds N to the system id and to every
+    port but ``gcs_remote``'s: every instance's GCS link sends there, as PX4's do."""
 
     system_id: int = field(default=1, metadata=check(lambda v: 1 <= v <= 250, "must be in 1..250"))
     api_local_port: int = 14580

@@ -3,7 +3,7 @@
 Every bound is named for what it bounds: ``s_max`` (image moments, dimensionless), ``v_max``
 (velocity in V, m/s), ``h_max`` (the acceleration input h in V, m/s^2) and ``yaw_rate_max``
 (rad/s). The paper's ``umax = (0.3, 2, 2, 2)`` is ``yaw_rate_max: 0.3`` and ``h_max: [2, 2, 2]``
-(SPEC.md section 6).
+(docs/model.md sections 8 and 9).
 """
 
 from __future__ import annotations
@@ -13,10 +13,9 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-import yaml
 
 from companion.desired import DesiredConfig
-from companion.schema import ProfileError, build, check, non_negative, positive
+from companion.schema import ProfileError, build, check, non_negative, positive, read_document
 
 
 def _all_positive(why: str = "every entry must be > 0") -> dict[str, Any]:
@@ -61,7 +60,7 @@ class TerminalConfig:
     """Terminal constraint ``|x(T) - xr|_P <= eps``.
 
     ``penalty``: exact L1 penalty ``penalty_weight * max(0, |x_N - xr|_P^2 - eps^2)`` (the hard
-    form is infeasible from the paper's s(0) at T = 0.4 s, SPEC.md section 5); ``hard``: the
+    form is infeasible from the paper's s(0) at T = 0.4 s, docs/model.md section 9); ``hard``: the
     constraint itself; ``off``: neither (the paper's experiment).
     """
 
@@ -327,9 +326,7 @@ def load_control_profile(path: str | Path) -> tuple[ControlConfig, DesiredConfig
     config holds an absolute path.
     """
     path = Path(path)
-    with path.open(encoding="utf-8") as fh:
-        doc = yaml.safe_load(fh)
-    control, desired = control_from_mapping(doc)
+    control, desired = control_from_mapping(read_document(path))
     design_path = Path(control.design_file).expanduser()
     if not design_path.is_absolute():
         design_path = (path.parent / design_path).resolve()

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import dataclasses
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -36,7 +39,7 @@ def test_first_solve_returns_everything(paper_nmpc) -> None:
     assert res.u.shape == (NU,) and res.x_pred.shape == (n + 1, 7) and res.u_pred.shape == (n, 4)
     np.testing.assert_allclose(res.x_pred[0], S0)
     assert res.iterations > 0 and 0 < res.solve_time_s < 1.0
-    # The terminal set cannot be reached from s(0) in T = 0.4 s (SPEC.md section 5).
+    # The terminal set cannot be reached from s(0) in T = 0.4 s (docs/model.md section 9).
     assert not res.in_terminal_set and not res.hard_terminal_ok
 
 
@@ -90,7 +93,7 @@ def test_disturbed_closed_loop_stays_in_x_and_u(paper_nmpc, paper_config, design
 def test_fallback_engages_on_an_infeasible_problem_and_the_loop_goes_on(
     paper_config, design
 ) -> None:
-    # The hard terminal constraint is infeasible from s(0) at T = 0.4 s (SPEC.md section 5).
+    # The hard terminal constraint is infeasible from s(0) at T = 0.4 s (docs/model.md section 9).
     hard = dataclasses.replace(
         paper_config, terminal=dataclasses.replace(paper_config.terminal, mode="hard")
     )
@@ -365,3 +368,24 @@ def test_prepare_refuses_what_it_cannot_warm(paper_nmpc, design) -> None:
     assert design.in_terminal_set(inside)
     assert not paper_nmpc.prepare(inside, 0.1)  # dual mode: the local law's step
     assert paper_nmpc.prepare(first.x_pred[1], 0.1)
+
+
+def test_building_the_qpoases_solver_prints_nothing_on_stdout() -> None:
+    # qpOASES prints a licence banner when a solver's memory is allocated; the companion's
+    # stdout carries its summary line (and a tool's JSON), so it must stay silent. A child
+    # process: C's stdout is block-buffered into a pipe and flushed only at its exit.
+    root = Path(__file__).resolve().parents[2]
+    code = (
+        "from companion.control import design as d\n"
+        "from companion.control.config import load_control_profile\n"
+        "from companion.control.nmpc import RobustNMPC\n"
+        "c, des = load_control_profile('config/sitl.yaml')\n"
+        "assert c.solver.qpsol == 'qpoases'\n"
+        "n = RobustNMPC(c, d.load(c.design_file, c, des.height_m), des.height_m, des.yaw_rad)\n"
+        "n.solve(n.x_ref)\n"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", code], cwd=root, capture_output=True, text=True, timeout=300
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout == ""

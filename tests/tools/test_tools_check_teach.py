@@ -4,6 +4,8 @@ at the desired pose (scenario ``desired``: (0, 0, -1) m, yaw 0, no disturbance).
 from __future__ import annotations
 
 import json
+import socket
+import time
 from pathlib import Path
 
 import pytest
@@ -13,9 +15,10 @@ from sitl_process import PROFILE, free_instance, running_sitl
 from companion.check import main as check_main
 from companion.desired import load_taught
 from companion.link.config import load_link_config
+from companion.profile import load_profile
 from companion.teach import main as teach_main
 
-A_STAR = 3.2144e-6  # SPEC.md section 3: a at the desired pose, lambda = 2.8 mm
+A_STAR = 3.2144e-6  # docs/model.md section 3: a at the desired pose, lambda = 2.8 mm
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -39,10 +42,13 @@ def test_check_reports_link_camera_and_detection(sitl, capsys) -> None:
     assert link["mode"] == "AUTO.LOITER" and link["armed"] is True
     assert 1.2 < link["clock_rate"] < 2.2  # the SITL runs at 2x (less when the machine is busy)
     # The streams come at the rates the profile asks for (autopilot clock), measured over a
-    # 2 s window.
+    # window long enough for the slowest (HOME_POSITION, 0.5 Hz); the SITL's own 1 Hz ones
+    # at 1 Hz, whatever the window's edges.
     wanted = load_link_config(PROFILE).stream_rates_hz
-    for name in ("ATTITUDE_QUATERNION", "LOCAL_POSITION_NED"):
+    for name in ("ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "HOME_POSITION"):
         assert link["rates_hz"][name] == pytest.approx(wanted[name], rel=0.15), name
+    for name in ("SYSTEM_TIME", "GPS_RAW_INT"):
+        assert link["rates_hz"][name] == pytest.approx(1.0, rel=0.05), name
     assert cam["resolution_px"] == [648, 486] and cam["binning"] == 4
     assert 7.0 < cam["frame_rate_hz"] < 11.0  # 10 Hz of SITL time; a busy reader skips some
     assert det["found"] and det["points"] == 4
@@ -93,6 +99,24 @@ def test_nothing_answering_exits_1(tmp_path: Path, capsys) -> None:
     assert not (tmp_path / "t.yaml").exists()
 
 
+def test_check_ends_at_once_without_a_link(tmp_path: Path, capsys) -> None:
+    # A port taken: the link's error at once, exit 1 (it waited for frames 10 s more).
+    profile = _quick_profile(tmp_path)
+    n = free_instance()
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:
+        taken.bind(("0.0.0.0", 14540 + n))
+        start = time.monotonic()
+        assert check_main(["--profile", str(profile), "--instance", str(n)]) == 1
+        assert time.monotonic() - start < 4.0  # the frames wait was 10 s
+    report = _last_json(capsys)
+    assert "in use" in report["link"]["error"] and not report["camera"]["found"]
+    # No autopilot: one connect timeout (0.5 s here), not one more waiting for frames.
+    start = time.monotonic()
+    assert check_main(["--profile", str(profile), "--instance", str(n)]) == 1
+    assert time.monotonic() - start < 5.0
+    assert "HEARTBEAT" in _last_json(capsys)["link"]["error"]
+
+
 def test_bad_profile_exits_2(tmp_path: Path, capsys) -> None:
     bad = _quick_profile(tmp_path)
     doc = yaml.safe_load(bad.read_text())
@@ -100,6 +124,7 @@ def test_bad_profile_exits_2(tmp_path: Path, capsys) -> None:
     bad.write_text(yaml.safe_dump(doc))
     assert check_main(["--profile", str(bad)]) == 2
     assert "desired.height_m" in capsys.readouterr().err
+    assert check_main(["--profile", str(PROFILE), "--duration", "0"]) == 2
     assert teach_main(["--profile", str(bad)]) == 2
     assert "desired.height_m" in capsys.readouterr().err
 
@@ -134,3 +159,25 @@ def test_check_through_a_video_stream_as_on_hardware(tmp_path: Path, capsys) -> 
     assert code == 0, report
     assert report["camera"]["resolution_px"] == [648, 486]
     assert report["detection"]["s"] == pytest.approx([0, 0, 1, 0], abs=0.01)
+
+
+def test_teach_prints_the_taught_file_the_profile_finds(
+    sitl, tmp_path: Path, capsys, monkeypatch
+) -> None:
+    # The profile names its taught file relative to its own directory, not to the shell's.
+    (tmp_path / "config").mkdir()
+    profile = _quick_profile(tmp_path).rename(tmp_path / "config" / "rig.yaml")
+    monkeypatch.chdir(tmp_path)
+    argv = ["--profile", "config/rig.yaml", "--instance", str(sitl.instance), "--frames", "3"]
+    assert teach_main(argv) == 0
+    out = capsys.readouterr().out
+    hint = next(line for line in out.splitlines() if line.startswith("to fly it:"))
+    value = hint.split("taught_file: ")[1].split("`")[0]
+    assert value == "rig.taught.yaml", hint
+    doc = yaml.safe_load(profile.read_text())
+    doc["desired"] = {**doc["desired"], "a_star_m2": None, "taught_file": value}
+    profile.write_text(yaml.safe_dump(doc))
+    assert load_profile(profile).desired.taught_file == str(tmp_path / "config" / value)
+    outside = tmp_path / "elsewhere.yaml"  # outside the profile's directory: absolute
+    assert teach_main([*argv, "--out", str(outside)]) == 0
+    assert f"taught_file: {outside}`" in capsys.readouterr().out
