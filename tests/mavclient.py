@@ -168,9 +168,31 @@ class MavClient:
         )
 
     def send_attitude(
-        self, q: tuple[float, float, float, float], thrust: float, yaw_rate: float = 0.0
+        self,
+        q: tuple[float, float, float, float],
+        thrust: float,
+        yaw_rate: float = 0.0,
+        type_mask: int = 0b0000_0011,
     ) -> None:
-        mask = 0b0000_0011  # ignore roll and pitch rate: attitude + yaw rate + thrust
+        """SET_ATTITUDE_TARGET; the default mask ignores roll and pitch rate (attitude + yaw
+        rate + thrust, PX4's reading), 7 ignores every body rate (what ArduCopter flies)."""
         self.conn.mav.set_attitude_target_send(
-            0, self.target_system, 1, mask, list(q), 0.0, 0.0, yaw_rate, thrust
+            0, self.target_system, 1, type_mask, list(q), 0.0, 0.0, yaw_rate, thrust
+        )
+
+    def send_velocity_accel(
+        self, v_ned: tuple[float, float, float], a_ned: tuple[float, float, float]
+    ) -> None:
+        """SET_POSITION_TARGET_LOCAL_NED with velocity (m/s) and acceleration feed-forward
+        (m/s^2), NED, yaw rate 0 (type mask 1031)."""
+        self.conn.mav.set_position_target_local_ned_send(
+            0, self.target_system, 1, mavlink.MAV_FRAME_LOCAL_NED, 1031,
+            0, 0, 0, *v_ned, *a_ned, 0, 0,
+        )  # fmt: skip
+
+    def rc_throttle(self, pwm: int) -> None:
+        """RC_CHANNELS_OVERRIDE of the throttle (channel 3) only; 0 releases it."""
+        keep = 65535  # UINT16_MAX: leave a channel as it is
+        self.conn.mav.rc_channels_override_send(
+            self.target_system, 1, keep, keep, pwm, keep, keep, keep, keep, keep
         )

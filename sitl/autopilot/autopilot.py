@@ -517,6 +517,10 @@ class Autopilot:
         self._enter_hold(est, Px4Mode.AUTO_LOITER)
         return ACCEPTED
 
+    def rc_override(self, t: float, channels: tuple[int, ...]) -> bool:
+        """RC_CHANNELS_OVERRIDE (PWM per channel): no RC is modelled here, so False."""
+        return False
+
     # ------------------------------------------------------------------ offboard setpoints
     def setpoint_attitude(
         self,

@@ -272,6 +272,10 @@ class MavlinkEndpoint:
             )
             if not ok:
                 self.dropped["rejected SET_POSITION_TARGET_LOCAL_NED"] += 1
+        elif kind == "RC_CHANNELS_OVERRIDE":
+            channels = tuple(int(getattr(msg, f"chan{i}_raw", 0)) for i in range(1, 9))
+            if not ap.rc_override(t, channels):
+                self.dropped["unhandled RC_CHANNELS_OVERRIDE"] += 1
         elif kind == "SET_MODE":
             if msg.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
                 ap.set_custom_mode(t, msg.custom_mode)
