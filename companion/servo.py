@@ -259,4 +259,5 @@ def setpoint_for(
         tuple(float(c) for c in v.v_ned),  # type: ignore[arg-type]
         tuple(float(c) for c in v.accel_ned),  # type: ignore[arg-type]
         v.yaw_rate,
+        due_in_s=delta_s,  # v_d is the velocity at the end of the interval
     )

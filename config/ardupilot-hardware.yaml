@@ -92,6 +92,7 @@ link:
   # link sets GUID_OPTIONS bit 3 so SET_ATTITUDE_TARGET thrust is thrust, not a climb rate.
   autopilot: arducopter
   backend: pymavlink             # mavsdk cannot fly ArduCopter (refused: see the README)
+  arducopter_hold: brake         # hold / hand-back mode; loiter follows the RC throttle stick
   setpoint_rate_hz: 20.0
   heartbeat_rate_hz: 1.0
   timesync_rate_hz: 1.0

@@ -135,6 +135,7 @@ link:                             # companion <-> autopilot (companion/link); --
   own_component: 191              # MAV_COMP_ID_ONBOARD_COMPUTER; own_system null = the vehicle's
   autopilot: auto                 # from the HEARTBEAT: px4 or arducopter (sitl --autopilot)
   backend: pymavlink              # or mavsdk (MAVSDK 4: cannot sign, re-sends setpoints itself)
+  arducopter_hold: brake          # ArduCopter's hold / hand-back; loiter flies the RC throttle
   watchdog_s: 0.3                 # mavsdk: a setpoint not renewed this long (autopilot s) -> hold
   setpoint_rate_hz: 20.0          # rates are Hz of the autopilot's clock
   heartbeat_rate_hz: 1.0

@@ -71,6 +71,10 @@ class LinkConfig:
     ``backend``: ``pymavlink`` or ``mavsdk`` (MAVSDK 4, which cannot sign: no signing key).
     ``watchdog_s``: autopilot seconds a setpoint may go unrenewed in OFFBOARD before the mavsdk
     backend replaces it by a hold (MAVSDK re-sends the last setpoint forever by itself).
+    ``arducopter_hold``: the mode FlightMode.HOLD is on ArduCopter (after takeoff, at every
+    hand-back): ``brake`` (default: BRAKE holds position and altitude whatever the RC sticks
+    say) or ``loiter`` (LOITER flies the throttle stick as a climb rate: with nobody on the
+    sticks and the throttle low, the vehicle descends until it lands).
     ``mavsdk_velocity_p``: the autopilot's velocity P gains (1/s; PX4 MPC_XY_VEL_P_ACC twice,
     MPC_Z_VEL_P_ACC): MAVSDK cannot send an acceleration feed-forward with a velocity, so the
     mavsdk backend adds acceleration / gain to the velocity setpoint instead.
@@ -102,6 +106,7 @@ class LinkConfig:
     accept_unsigned: bool = False
     tlog_path: str | None = None
     backend: Literal["pymavlink", "mavsdk"] = "pymavlink"
+    arducopter_hold: Literal["brake", "loiter"] = "brake"
     watchdog_s: float = field(default=0.3, metadata=positive())
     mavsdk_velocity_p: tuple[float, float, float] = field(
         default=(1.8, 1.8, 4.0),

@@ -36,7 +36,14 @@ from companion.link.errors import (
 from companion.link.gcs import named_value_float_message, statustext_messages
 from companion.link.interface import CommandHandler, SentSetpoint, SetpointListener
 from companion.link.modes import AutoModes, FlightMode, arducopter, modes_for
-from companion.link.setpoints import AttitudeSetpoint, Setpoint, encode_setpoint
+from companion.link.setpoints import (
+    ATTITUDE_ONLY_TYPE_MASK,
+    ATTITUDE_TYPE_MASK,
+    AttitudeSetpoint,
+    Setpoint,
+    VelocitySetpoint,
+    encode_setpoint,
+)
 from companion.link.signing import enable_signing, read_signing_key
 from companion.link.state import AttitudeSink, TelemetryDecoder, VehicleState
 from companion.link.tlog import TlogWriter
@@ -78,7 +85,7 @@ class MavlinkLink(TelemetryWaits):
         transport: Transport | None = None,
     ) -> None:
         self.cfg = cfg
-        self.modes = modes_for(cfg.autopilot)
+        self.modes = modes_for(cfg.autopilot, cfg.arducopter_hold)
         self.clock = AutopilotClock()
         self._state = VehicleState()
         self._sinks: list[AttitudeSink] = list(attitude_sinks or [])
@@ -112,6 +119,11 @@ class MavlinkLink(TelemetryWaits):
         self._param_waits: dict[str, list[asyncio.Future[float]]] = defaultdict(list)
         # ArduCopter: GUID_OPTIONS bit 3 confirmed set (None: not ArduCopter or not tried)
         self.thrust_is_thrust: bool | None = None
+        # ArduCopter: ATC_ANGLE_BOOST on (its default), so the thrust sent is unboosted
+        self.angle_boost = True
+        # ArduCopter: the velocity line the current velocity setpoint is sent on, and since when
+        self._line: ac.VelocityLine | None = None
+        self._line_local_s = 0.0
         # ArduCopter: a GUIDED mode we asked for is on, so the setpoint kind picks the mode
         self._guided_engaged = False
         self._guided_switch: asyncio.Task[None] | None = None
@@ -382,6 +394,7 @@ class MavlinkLink(TelemetryWaits):
         if self._closed or not self._opened:
             raise LinkClosedError("link is not open")
         self._setpoint = sp
+        self._start_line(sp)
         self._follow_setpoint_kind()
         if not self.streaming:
             self.stream_started_us = self.autopilot_time_us()
@@ -393,23 +406,55 @@ class MavlinkLink(TelemetryWaits):
 
     def stop_streaming(self) -> None:
         self._setpoint = None
+        self._line = None
         self._guided_engaged = False
         if self._stream_task is not None:
             self._stream_task.cancel()
             self._stream_task = None
         self.stream_started_us = None
 
+    def _elapsed_s(self, since_local_s: float, ap_us: int | None) -> float:
+        """Autopilot seconds from local time ``since_local_s`` to autopilot time ``ap_us``."""
+        since_us = self.autopilot_time_us(since_local_s)
+        if since_us is None or ap_us is None:
+            return time.monotonic() - since_local_s
+        return (ap_us - since_us) / 1e6
+
+    def _start_line(self, sp: Setpoint) -> None:
+        """ArduCopter: the velocity line of a new setpoint, from where the last one is now."""
+        if arducopter(self.modes) is None or not isinstance(sp, VelocitySetpoint):
+            self._line = None
+            return
+        now = time.monotonic()
+        elapsed = self._elapsed_s(self._line_local_s, self.autopilot_time_us(now))
+        self._line = ac.velocity_line(sp, self._line, elapsed)
+        self._line_local_s = now
+
+    def _wire_setpoint(self, sp: Setpoint, ap_us: int | None) -> tuple[Setpoint, int]:
+        """The setpoint as this autopilot must receive it, and the attitude type_mask
+        (ArduCopter: see :mod:`companion.link.arducopter`; PX4: as it is, mask 3)."""
+        if arducopter(self.modes) is None:
+            return sp, ATTITUDE_TYPE_MASK
+        if isinstance(sp, AttitudeSetpoint):
+            return (ac.unboosted(sp) if self.angle_boost else sp), ATTITUDE_ONLY_TYPE_MASK
+        if self._line is not None:
+            elapsed = self._elapsed_s(self._line_local_s, ap_us)
+            return self._line.at(elapsed), ATTITUDE_ONLY_TYPE_MASK
+        return sp, ATTITUDE_ONLY_TYPE_MASK
+
     def _send_setpoint(self) -> None:
         sp = self._setpoint
         if sp is None:
             return
         ap_us = self.autopilot_time_us()
+        wire, attitude_mask = self._wire_setpoint(sp, ap_us)
         msg = encode_setpoint(
             self._tx,
-            sp,
+            wire,
             0 if ap_us is None else ap_us // 1000,
             self.cfg.target_system,
             self.cfg.target_component,
+            attitude_mask,
         )
         self._send(msg)
         self.setpoints_sent += 1
@@ -661,12 +706,13 @@ class MavlinkLink(TelemetryWaits):
 
     # ------------------------------------------------------------------ ArduCopter
     async def _arducopter_thrust_as_thrust(self) -> None:
-        """Set GUID_OPTIONS bit 3 so attitude thrust is thrust (companion.link.arducopter)."""
+        """Set GUID_OPTIONS bits 3 and 4: attitude thrust is thrust, velocity is velocity
+        (companion.link.arducopter); read ATC_ANGLE_BOOST."""
         try:
             current = await self.get_param(ac.GUID_OPTIONS)
-            if not ac.thrust_is_thrust(current):
+            if ac.with_companion_bits(current) != int(current):
                 current = await self.set_param(
-                    ac.GUID_OPTIONS, float(ac.with_thrust_bit(current)), int32=True
+                    ac.GUID_OPTIONS, float(ac.with_companion_bits(current)), int32=True
                 )
         except (TimeoutError, LinkError) as exc:
             log.warning("GUID_OPTIONS: %s; attitude output will be refused", exc)
@@ -674,6 +720,16 @@ class MavlinkLink(TelemetryWaits):
             return
         self.thrust_is_thrust = ac.thrust_is_thrust(current)
         log.info("GUID_OPTIONS = %d (thrust as thrust: %s)", current, self.thrust_is_thrust)
+        if not int(current) & ac.NO_POSITION_XY:
+            log.warning("GUID_OPTIONS bit 4 not set: GUIDED also holds the integrated position")
+        try:
+            self.angle_boost = bool(int(await self.get_param(ac.ANGLE_BOOST)))
+        except (TimeoutError, LinkError) as exc:
+            log.warning("%s: %s; assuming its default (on)", ac.ANGLE_BOOST, exc)
+            self.angle_boost = True
+        log.info(
+            "%s on: %s (attitude thrust sent times cos(tilt))", ac.ANGLE_BOOST, self.angle_boost
+        )
 
     async def _arducopter_takeoff(self, altitude_m: float) -> None:
         if self._state.mode is not FlightMode.OFFBOARD:
@@ -691,7 +747,7 @@ class MavlinkLink(TelemetryWaits):
             await self._wait_for(climbed, ac.takeoff_wait_s(altitude_m, self.cfg.mode_timeout_s))
         except TimeoutError:
             raise LinkError(f"takeoff to {altitude_m:g} m accepted but not reached") from None
-        await self.set_mode(FlightMode.HOLD)  # LOITER: hold, as PX4 does after its takeoff
+        await self.set_mode(FlightMode.HOLD)  # BRAKE (or LOITER): hold, as PX4 after takeoff
 
     async def request_message(self, msg_id: int) -> int:
         """MAV_CMD_REQUEST_MESSAGE: the autopilot sends ``msg_id`` once; returns MAV_RESULT."""

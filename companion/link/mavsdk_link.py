@@ -182,7 +182,7 @@ class MavsdkLink(TelemetryWaits):
             log.warning("link.tlog_path %s: no .tlog on a serial mavsdk link", cfg.tlog_path)
         self._relay: UdpTlogRelay | None = None
         self._ardupilot_seen = False  # a HEARTBEAT of the autopilot named ArduPilot
-        self.modes = modes_for(cfg.autopilot)
+        self.modes = modes_for(cfg.autopilot, cfg.arducopter_hold)
         self.clock = AutopilotClock()
         self.hover_thrust = hover_thrust
         self._state = VehicleState()

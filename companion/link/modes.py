@@ -106,6 +106,12 @@ class Px4Modes:
         return px4_custom_mode(*self.modes[mode])
 
 
+ARDUCOPTER_LOITER = 5
+ARDUCOPTER_BRAKE = 17
+# ``link.arducopter_hold`` -> the mode number FlightMode.HOLD asks ArduCopter for.
+ARDUCOPTER_HOLD_MODES = {"brake": ARDUCOPTER_BRAKE, "loiter": ARDUCOPTER_LOITER}
+
+
 @dataclass(frozen=True)
 class ArduCopterModes:
     """ArduCopter: FlightMode <-> ``custom_mode`` number (GUIDED takes our setpoints).
@@ -114,14 +120,20 @@ class ArduCopterModes:
     attitude setpoints (:meth:`offboard_params`); both decode as OFFBOARD, so the supervisor's
     "left OFFBOARD" check holds for either. Takeoff in GUIDED and the thrust semantics are the
     link's job (:mod:`companion.link.mavlink_link`).
+
+    FlightMode.HOLD (after takeoff, at a hand-back) asks for ``hold_mode``: BRAKE (17) by
+    default, which holds position and altitude and ignores the RC sticks; LOITER (5) flies the
+    throttle stick as a climb rate, so with nobody on the sticks and the throttle low it
+    descends until it lands. Both decode as HOLD.
     """
 
     name: str = "arducopter"
+    hold_mode: int = ARDUCOPTER_BRAKE
     modes: dict[FlightMode, int] = field(
         default_factory=lambda: {
             FlightMode.OFFBOARD: 4,  # GUIDED
             FlightMode.POSITION: 16,  # POSHOLD
-            FlightMode.HOLD: 5,  # LOITER
+            FlightMode.HOLD: ARDUCOPTER_LOITER,  # decoding; requests use hold_mode
             FlightMode.LAND: 9,
             FlightMode.RTL: 6,
             FlightMode.MANUAL: 0,  # STABILIZE
@@ -130,13 +142,19 @@ class ArduCopterModes:
     names: dict[int, str] = field(
         default_factory=lambda: {
             0: "STABILIZE", 2: "ALT_HOLD", 3: "AUTO", 4: "GUIDED", 5: "LOITER", 6: "RTL",
-            9: "LAND", 16: "POSHOLD", 20: "GUIDED_NOGPS",
+            9: "LAND", 16: "POSHOLD", 17: "BRAKE", 20: "GUIDED_NOGPS",
         }
     )  # fmt: skip
+
+    def __post_init__(self) -> None:
+        if self.hold_mode not in ARDUCOPTER_HOLD_MODES.values():
+            raise ValueError(f"ArduCopter hold mode must be BRAKE or LOITER, got {self.hold_mode}")
 
     def decode(self, custom_mode: int) -> FlightMode:
         if custom_mode == 20:  # GUIDED_NOGPS also follows SET_ATTITUDE_TARGET
             return FlightMode.OFFBOARD
+        if custom_mode in (ARDUCOPTER_BRAKE, ARDUCOPTER_LOITER):
+            return FlightMode.HOLD
         for mode, number in self.modes.items():
             if number == custom_mode:
                 return mode
@@ -146,7 +164,8 @@ class ArduCopterModes:
         return self.names.get(custom_mode, f"MODE{custom_mode}")
 
     def set_mode_params(self, mode: FlightMode) -> tuple[float, float, float]:
-        return float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(self.modes[mode]), 0.0
+        number = self.hold_mode if mode is FlightMode.HOLD else self.modes[mode]
+        return float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(number), 0.0
 
     def offboard_params(self, attitude: bool) -> tuple[float, float, float]:
         """DO_SET_MODE param1..3 for following our setpoints: GUIDED_NOGPS for attitude
@@ -162,10 +181,12 @@ class AutoModes:
     """The personality the HEARTBEAT's ``autopilot`` field names (``link.autopilot: auto``).
 
     PX4's until :meth:`select` sees MAV_AUTOPILOT_ARDUPILOTMEGA (3); the link calls it on every
-    HEARTBEAT of its autopilot, before the mode is decoded.
+    HEARTBEAT of its autopilot, before the mode is decoded. ``arducopter_hold``: the hold mode
+    number the ArduCopter personality asks for (:class:`ArduCopterModes`).
     """
 
-    def __init__(self) -> None:
+    def __init__(self, arducopter_hold: int = ARDUCOPTER_BRAKE) -> None:
+        self.arducopter_hold = arducopter_hold
         self.inner: Px4Modes | ArduCopterModes = Px4Modes()
 
     @property
@@ -176,7 +197,7 @@ class AutoModes:
         """Switch to the personality of HEARTBEAT.autopilot (MAV_AUTOPILOT)."""
         if autopilot_type == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA:
             if not isinstance(self.inner, ArduCopterModes):
-                self.inner = ArduCopterModes()
+                self.inner = ArduCopterModes(hold_mode=self.arducopter_hold)
         elif autopilot_type == mavlink.MAV_AUTOPILOT_PX4 and not isinstance(self.inner, Px4Modes):
             self.inner = Px4Modes()
 
@@ -196,13 +217,15 @@ def arducopter(modes: AutopilotModes) -> ArduCopterModes | None:
     return inner if isinstance(inner, ArduCopterModes) else None
 
 
-def modes_for(autopilot: str) -> AutopilotModes:
+def modes_for(autopilot: str, arducopter_hold: str = "brake") -> AutopilotModes:
     """The mode personality named in the profile (``link.autopilot``; ``auto``: from the
-    HEARTBEAT, see :class:`AutoModes`)."""
+    HEARTBEAT, see :class:`AutoModes`); ``arducopter_hold`` (``brake`` or ``loiter``,
+    ``link.arducopter_hold``) is the mode ArduCopter holds in."""
+    hold = ARDUCOPTER_HOLD_MODES[arducopter_hold]
     if autopilot == "auto":
-        return AutoModes()
+        return AutoModes(hold)
     if autopilot == "px4":
         return Px4Modes()
     if autopilot == "arducopter":
-        return ArduCopterModes()
+        return ArduCopterModes(hold_mode=hold)
     raise KeyError(f"no mode personality for autopilot '{autopilot}'")

@@ -14,11 +14,14 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from companion.rotations import quat_from_euler
 
-# SET_ATTITUDE_TARGET: ignore body roll and pitch rate -> attitude + yaw rate + thrust.
+# SET_ATTITUDE_TARGET: ignore body roll and pitch rate -> attitude + yaw rate + thrust (3).
 ATTITUDE_TYPE_MASK = (
     mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
     | mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
 )
+# ... or every body rate ignored -> attitude (its yaw included) + thrust (7): ArduCopter drops
+# 3 as ill-defined body rates.
+ATTITUDE_ONLY_TYPE_MASK = ATTITUDE_TYPE_MASK | mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE
 _POS_IGNORE = (
     mavlink.POSITION_TARGET_TYPEMASK_X_IGNORE
     | mavlink.POSITION_TARGET_TYPEMASK_Y_IGNORE
@@ -62,14 +65,24 @@ class AttitudeSetpoint:
 
 @dataclass(frozen=True)
 class VelocitySetpoint:
-    """Velocity (m/s, NED), optional acceleration feed-forward (m/s^2, NED), yaw rate (rad/s)."""
+    """Velocity (m/s, NED), optional acceleration feed-forward (m/s^2, NED), yaw rate (rad/s).
+
+    ``due_in_s``: the velocity is the one due that many seconds after the setpoint is set (the
+    NMPC's interval), ``accel_ned`` its rate of change until then; None: the velocity now. PX4
+    flies ``v_ned`` with the feed-forward as given; ArduCopter integrates the feed-forward into
+    the velocity itself, so its link sends the velocity of the moment on a line to ``v_ned``
+    instead (:class:`companion.link.arducopter.VelocityLine`).
+    """
 
     v_ned: tuple[float, float, float]
     accel_ned: tuple[float, float, float] | None = None
     yaw_rate: float = 0.0
+    due_in_s: float | None = None
 
     def __post_init__(self) -> None:
         _finite((*self.v_ned, *(self.accel_ned or ()), self.yaw_rate), "velocity setpoint")
+        if self.due_in_s is not None and not (math.isfinite(self.due_in_s) and self.due_in_s >= 0):
+            raise ValueError(f"velocity setpoint due_in_s must be >= 0 s, got {self.due_in_s}")
 
 
 Setpoint = AttitudeSetpoint | VelocitySetpoint
@@ -104,13 +117,17 @@ def encode_setpoint(
     time_boot_ms: int,
     target_system: int,
     target_component: int,
+    attitude_type_mask: int = ATTITUDE_TYPE_MASK,
 ) -> mavlink.MAVLink_message:
-    """SET_ATTITUDE_TARGET (type_mask 3) or SET_POSITION_TARGET_LOCAL_NED (frame LOCAL_NED)."""
+    """SET_ATTITUDE_TARGET (``attitude_type_mask``: 3, or 7 for ArduCopter, which then reads
+    the yaw from ``q`` alone) or SET_POSITION_TARGET_LOCAL_NED (frame LOCAL_NED)."""
     t_ms = int(time_boot_ms) & 0xFFFFFFFF
     if isinstance(sp, AttitudeSetpoint):
+        ignored = attitude_type_mask & mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE
+        yaw_rate = 0.0 if ignored else sp.yaw_rate
         return mav.set_attitude_target_encode(
-            t_ms, target_system, target_component, ATTITUDE_TYPE_MASK, list(sp.q),
-            0.0, 0.0, sp.yaw_rate, sp.thrust,
+            t_ms, target_system, target_component, attitude_type_mask, list(sp.q),
+            0.0, 0.0, yaw_rate, sp.thrust,
         )  # fmt: skip
     accel = sp.accel_ned or (0.0, 0.0, 0.0)
     mask = VELOCITY_TYPE_MASK if sp.accel_ned is None else VELOCITY_ACCEL_TYPE_MASK

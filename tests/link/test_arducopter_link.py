@@ -2,7 +2,9 @@
 
 ``link.autopilot: auto`` must pick ArduCopter from the HEARTBEAT; OFFBOARD means GUIDED for
 velocity setpoints and GUIDED_NOGPS for attitude ones (both decode as FlightMode.OFFBOARD);
-takeoff goes through GUIDED; GUID_OPTIONS bit 3 is set on connect so our thrust is thrust.
+takeoff goes through GUIDED; GUID_OPTIONS bits 3 and 4 are set on connect so our thrust is
+thrust and our velocity is flown as velocity; the hold is BRAKE; velocity setpoints with a
+feed-forward are sent as velocity lines, which keep the vehicle within the NMPC's bound.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ import asyncio
 import dataclasses
 
 import pytest
+from arducopter_guided import V_MAX, flights
 from pymavlink.dialects.v20 import common as mavlink
 from sitl_process import PROFILE, running_sitl
 
@@ -77,11 +80,11 @@ def test_ground_to_guided_velocity_then_nogps_attitude_then_land():
                 assert link.state.autopilot_type == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
                 assert link.state.mode_label == "STABILIZE"
                 assert link.thrust_is_thrust is True
-                assert await link.get_param("GUID_OPTIONS") == 8.0
+                assert await link.get_param("GUID_OPTIONS") == 24.0  # bits 3 and 4
                 await link.arm()
-                await link.takeoff(2.0)  # GUIDED, climb, then LOITER like PX4's takeoff
+                await link.takeoff(2.0)  # GUIDED, climb, then BRAKE like PX4's takeoff
                 assert link.state.mode is FlightMode.HOLD
-                assert link.state.mode_label == "LOITER"
+                assert link.state.mode_label == "BRAKE"
                 assert -link.state.position_ned[2] > 1.85
 
                 link.set_setpoint(VelocitySetpoint((1.0, 0.0, 0.0)))
@@ -104,10 +107,10 @@ def test_ground_to_guided_velocity_then_nogps_attitude_then_land():
                 # thrust holds altitude (thrust is thrust; a climb-rate reading of 0.5 would
                 # also hold, so lean on 0.55 below).
                 await link.hold()
-                assert link.state.mode_label == "LOITER"
+                assert link.state.mode_label == "BRAKE"
                 link.set_setpoint(AttitudeSetpoint(level, 0.0, 0.5))
                 await asyncio.sleep(0.3 / SPEED)
-                assert link.state.mode_label == "LOITER"  # not engaged: no switch by itself
+                assert link.state.mode_label == "BRAKE"  # not engaged: no switch by itself
                 await link.start_offboard()
                 assert link.state.mode_label == "GUIDED_NOGPS"
                 assert link.state.mode is FlightMode.OFFBOARD
@@ -126,3 +129,44 @@ def test_ground_to_guided_velocity_then_nogps_attitude_then_land():
                 await link.close()
 
         run(scenario(), timeout=60.0)
+
+
+def test_velocity_lines_keep_the_bound_the_feed_forward_broke():
+    """The measured failure, reproduced: the velocity due with the feed-forward flies about
+    twice the 0.49 m/s bound (ArduCopter integrates the feed-forward); the link's velocity
+    lines keep it."""
+    with running_sitl("--no-camera", "--autopilot", "ardupilot", speed=SPEED) as sitl:
+        res = run(flights(sitl, ("end+ff", "line"), 8.0), timeout=120.0)
+    cap = float(V_MAX[0])
+    assert res["end+ff"]["peak_speed_m_s"] > 1.4 * cap, res
+    assert res["line"]["peak_speed_m_s"] < 1.1 * cap, res
+    assert res["line"]["overshoot_m"] < 0.25, res
+
+
+def test_loiter_hold_sinks_without_a_pilot_and_brake_does_not():
+    """ArduCopter's LOITER flies the RC throttle stick as a climb rate; the SITL's RC, like
+    ArduPilot SITL's, holds it low. Handing back in LOITER loses height, in BRAKE it does not."""
+    with running_sitl("--no-camera", "--autopilot", "ardupilot", speed=SPEED) as sitl:
+
+        async def hold_for(hold: str) -> float:
+            link = MavlinkLink(link_config(sitl, arducopter_hold=hold))
+            try:
+                await link.connect()
+                await link.wait_healthy(5.0)
+                if not link.state.armed:
+                    await link.arm()
+                    await link.takeoff(3.0)
+                link.set_setpoint(VelocitySetpoint((0.0, 0.0, 0.0)))
+                await link.start_offboard()
+                await link.sleep_autopilot(1.0)
+                z0 = link.state.position_ned[2]
+                link.stop_streaming()
+                assert await link.hand_back() is None
+                assert link.state.mode_label == hold.upper()
+                await link.sleep_autopilot(1.0)
+                return link.state.position_ned[2] - z0  # NED: > 0 is a loss of height
+            finally:
+                await link.close()
+
+        assert run(hold_for("brake")) < 0.1
+        assert run(hold_for("loiter")) > 0.5
