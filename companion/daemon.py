@@ -92,6 +92,23 @@ def _percentile(values: list[float], q: float) -> float:
 LATENCY_STAGES = ("camera", "vision", "wait", "solve", "send")
 
 
+WARNING_STATES = (
+    State.TARGET_LOST,
+    State.LINK_LOST,
+    State.PILOT_TOOK_OVER,
+    State.ABORTING,
+    State.SOLVER_HOLD,
+)
+
+
+def transition_statustext(new: State, reason: str) -> tuple[int, str]:
+    """(MAV_SEVERITY, text) the GCS is told when the supervisor enters ``new``: the whole
+    reason, which the link sends in 50-byte chunks when it is longer."""
+    warn = new in WARNING_STATES
+    severity = mavlink.MAV_SEVERITY_WARNING if warn else mavlink.MAV_SEVERITY_INFO
+    return severity, f"IBVS: {reason}"
+
+
 @dataclasses.dataclass
 class Stats:
     frames: int = 0
@@ -270,20 +287,8 @@ class Companion:
                 self._follower = None
         if new == State.SERVOING and self._servo_mark is None:
             self._servo_mark = (time.monotonic(), time.process_time())
-        severity = (
-            mavlink.MAV_SEVERITY_WARNING
-            if new
-            in (
-                State.TARGET_LOST,
-                State.LINK_LOST,
-                State.PILOT_TOOK_OVER,
-                State.ABORTING,
-                State.SOLVER_HOLD,
-            )
-            else mavlink.MAV_SEVERITY_INFO
-        )
         with contextlib.suppress(Exception):
-            self.link.send_statustext(severity, f"IBVS: {reason}"[:50])
+            self.link.send_statustext(*transition_statustext(new, reason))
 
     # ------------------------------------------------------------------ frames
     async def _frames(self, source: Any) -> None:

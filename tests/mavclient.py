@@ -196,3 +196,22 @@ class MavClient:
         self.conn.mav.rc_channels_override_send(
             self.target_system, 1, keep, keep, pwm, keep, keep, keep, keep, keep
         )
+
+
+def reassemble_statustexts(msgs: list) -> list[str]:
+    """Texts of a STATUSTEXT sequence by MAVLink 2's chunking rule (independent of the
+    companion's decoder)."""
+    out: list[str] = []
+    pending: dict[int, dict[int, bytes]] = {}
+    for m in msgs:
+        raw = bytes(m._text_raw).split(b"\x00", 1)[0]
+        if m.id == 0:
+            out.append(raw.decode("utf-8"))
+            continue
+        chunks = pending.setdefault(m.id, {})
+        chunks[m.chunk_seq] = raw
+        if len(raw) < 50:
+            joined = b"".join(chunks[k] for k in sorted(chunks))
+            out.append(joined.decode("utf-8"))
+            del pending[m.id]
+    return out

@@ -1,4 +1,10 @@
-"""Messages the companion sends to the GCS: STATUSTEXT and NAMED_VALUE_FLOAT (pure encoders)."""
+"""Messages the companion sends to the GCS: STATUSTEXT and NAMED_VALUE_FLOAT (pure encoders).
+
+A STATUSTEXT longer than its 50-byte field goes out in chunks, as MAVLink 2 specifies: one
+nonzero ``id`` for the whole text, ``chunk_seq`` counting from 0, every chunk but the last
+full (50 bytes), the last shorter (an empty one when the text fills its chunks exactly). A
+receiver joins the chunks' BYTES before decoding them: a UTF-8 character may straddle two.
+"""
 
 from __future__ import annotations
 
@@ -26,6 +32,23 @@ def statustext_messages(
         chunks.append(b"")  # a short (empty) last chunk tells the receiver the text ended
     msg_id = next(_ids) % 0xFFFF + 1
     return [mav.statustext_encode(severity, chunk, msg_id, seq) for seq, chunk in enumerate(chunks)]
+
+
+def statustext_bytes(msg: object) -> bytes:
+    """The text of a received STATUSTEXT as bytes, up to its first NUL (pymavlink decodes the
+    field as ASCII, so the raw bytes are what a chunked UTF-8 text is joined from)."""
+    raw = getattr(msg, "_text_raw", None)
+    if not isinstance(raw, bytes | bytearray):
+        text = getattr(msg, "text", b"")
+        raw = text.encode("utf-8", errors="replace") if isinstance(text, str) else bytes(text)
+    return bytes(raw).split(b"\x00", 1)[0]
+
+
+def ascii_only(text: str) -> str:
+    """``text`` with every non-ASCII character replaced by ``?`` (one byte each), for senders
+    that carry the field as a JSON string (MAVSDK's mavlink_direct) and would otherwise
+    re-encode it to a different length."""
+    return text.encode("ascii", errors="replace").decode("ascii")
 
 
 def named_value_float_message(

@@ -75,7 +75,7 @@ from companion.link.errors import (
     NoSetpointError,
     ProfileMismatchError,
 )
-from companion.link.gcs import named_value_float_message, statustext_messages
+from companion.link.gcs import ascii_only, named_value_float_message, statustext_messages
 from companion.link.interface import SentSetpoint, SetpointListener
 from companion.link.modes import AutoModes, FlightMode, modes_for
 from companion.link.setpoints import AttitudeSetpoint, Setpoint, hold_like
@@ -742,8 +742,9 @@ class MavsdkLink(TelemetryWaits):
         self._spawn(send(), msg.get_type().lower())
 
     def send_statustext(self, severity: int, text: str) -> None:
-        """STATUSTEXT (MAV_SEVERITY, chunked beyond 50 bytes) through ``mavlink_direct``."""
-        for msg in statustext_messages(self._encoder, severity, text):
+        """STATUSTEXT (MAV_SEVERITY, chunked beyond 50 bytes) through ``mavlink_direct``, which
+        carries the text as a JSON string: non-ASCII characters go out as ``?``."""
+        for msg in statustext_messages(self._encoder, severity, ascii_only(text)):
             self._send_direct(msg)
 
     def send_named_value_float(self, name: str, value: float) -> None:

@@ -17,6 +17,7 @@ from typing import Any, Protocol
 from pymavlink.dialects.v20 import common as mavlink
 
 from companion.link.clock import AutopilotClock
+from companion.link.gcs import statustext_bytes
 from companion.link.modes import AutopilotModes, FlightMode
 from companion.link.setpoints import quat_from_euler
 
@@ -165,7 +166,7 @@ class TelemetryDecoder:
         self.modes = modes
         self.attitude_sinks = attitude_sinks if attitude_sinks is not None else []
         self.on_mode_change = on_mode_change
-        self._chunks: dict[int, list[str]] = {}
+        self._chunks: dict[int, list[bytes]] = {}
 
     def handle(self, msg: Any, local_s: float) -> None:
         """Apply one message from the autopilot received at ``local_s`` (monotonic s)."""
@@ -239,15 +240,15 @@ class TelemetryDecoder:
         self.state.home_amsl_m = float(msg.altitude) / 1000.0
 
     def _on_statustext(self, msg: Any, local_s: float, _stamp: int | None) -> None:
-        text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode(errors="replace")
-        text = text.rstrip("\x00")
+        raw = statustext_bytes(msg)
         chunk_id = int(getattr(msg, "id", 0) or 0)
         if chunk_id:
             parts = self._chunks.setdefault(chunk_id, [])
-            parts.append(text)
-            if len(text) >= STATUSTEXT_CHUNK and len(parts) < 20:
+            parts.append(raw)
+            if len(raw) >= STATUSTEXT_CHUNK and len(parts) < 20:
                 return  # more chunks follow
-            text = "".join(self._chunks.pop(chunk_id))
+            raw = b"".join(self._chunks.pop(chunk_id))
+        text = raw.decode("utf-8", errors="replace")
         self.state.statustexts.append(StatusText(int(msg.severity), text, local_s))
 
 

@@ -19,7 +19,7 @@ from typing import Any
 
 import pytest
 from flightlib import derived_profile, fly
-from mavclient import gcs_connection
+from mavclient import gcs_connection, reassemble_statustexts
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 from sitl_process import PROFILE, running_sitl
@@ -251,6 +251,36 @@ def test_telemetry_on_the_autopilot_clock_and_gcs_messages(hover):
     nvf = gcs.of("NAMED_VALUE_FLOAT", src=src)[0]
     assert nvf.name.rstrip("\x00") == "ibvs_e" and nvf.value == pytest.approx(0.25)
     assert abs(nvf.time_boot_ms - gcs_ms) < 1000  # stamped with the autopilot's clock (ms)
+
+
+def test_long_statustexts_reach_the_gcs_in_chunks(hover):
+    """MAVSDK's mavlink_direct carries id and chunk_seq: a text over 50 bytes arrives whole
+    (the SITL forwards the companion's STATUSTEXT to its GCS link, as an autopilot does)."""
+    gcs = GcsListener(hover)
+    long_text = "IBVS: disengaged by the GCS: holding and handing back (mavsdk)"
+    texts = [long_text, "IBVS: " + "y" * 94, "IBVS: 0.5° off"]  # the degree sign: "?"
+
+    async def scenario():
+        link = MavsdkLink(link_config(hover, stream_rates_hz={}))
+        try:
+            await link.connect()
+            for text in texts:
+                link.send_statustext(mavlink.MAV_SEVERITY_NOTICE, text)
+            src = (hover.system_id, 191)
+            await wait_until(
+                lambda: len(reassemble_statustexts(gcs.of("STATUSTEXT", src=src))) >= 3,
+                5.0,
+                "three reassembled STATUSTEXTs at the GCS",
+            )
+            return reassemble_statustexts(gcs.of("STATUSTEXT", src=src))
+        finally:
+            await link.close()
+
+    try:
+        got = run(scenario())
+    finally:
+        gcs.close()
+    assert got == [long_text, texts[1], "IBVS: 0.5? off"]
 
 
 def test_close_ends_every_task_and_refuses_later_use(hover):
