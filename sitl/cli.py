@@ -87,6 +87,13 @@ def build_parser() -> argparse.ArgumentParser:
         default="px4",
         help="autopilot personality: px4, or ardupilot (ArduCopter modes, GUIDED semantics)",
     )
+    p.add_argument(
+        "--tcp-port",
+        type=int,
+        metavar="PORT",
+        help="also serve the API link as a MAVLink stream on this TCP port (+ --instance),"
+        " as ArduPilot SITL serves SERIAL0 on 5760; 0: a free port (see the ready line)",
+    )
     p.add_argument("-v", "--verbose", action="store_true")
     return p
 
@@ -115,6 +122,10 @@ def main(argv: list[str] | None = None) -> int:
     if not 0 <= args.instance <= 200:
         print("sitl: --instance must be in 0..200", file=sys.stderr)
         return 2
+    tcp = args.tcp_port
+    if tcp is not None and tcp != 0 and not 0 < tcp + args.instance < 65536:
+        print("sitl: --tcp-port (+ --instance) must be a port in 1..65535, or 0", file=sys.stderr)
+        return 2
     try:
         cfg = load_config(args.profile, args.set)
         key = read_signing_key(args.signing_key) if args.signing_key else None
@@ -134,6 +145,7 @@ def main(argv: list[str] | None = None) -> int:
         signing_key=key,
         duration_s=args.duration,
         autopilot=args.autopilot,
+        tcp_port=args.tcp_port,
     )
     try:
         sim = Simulation(cfg, opts)
@@ -154,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, _stop)
     signal.signal(signal.SIGTERM, _stop)
     assert sim.endpoint is not None
-    api, gcs = sim.endpoint.links
+    api, gcs = sim.endpoint.links[:2]
     ready = {
         "event": "ready",
         "system_id": sim.endpoint.system_id,
@@ -169,6 +181,7 @@ def main(argv: list[str] | None = None) -> int:
         ),
         "signing": key is not None,
         "autopilot": args.autopilot,
+        "tcp": None if sim.endpoint.tcp is None else f"tcp 0.0.0.0:{sim.endpoint.tcp.local_port}",
     }
     print(json.dumps(ready), flush=True)
     try:

@@ -50,6 +50,7 @@ class RunOptions:
     signing_key: bytes | None = None
     duration_s: float | None = None
     autopilot: str = "px4"  # personality: "px4" or "ardupilot" (sitl.autopilot.personality)
+    tcp_port: int | None = None  # also serve the API link on this TCP port (+ instance)
 
 
 class Simulation:
@@ -112,7 +113,13 @@ class Simulation:
                     hfov_deg=round(facts.streams[0].hfov_deg),
                 )
             self.endpoint = MavlinkEndpoint(
-                cfg.mavlink, opts.instance, self, self.params, advert, opts.signing_key
+                cfg.mavlink,
+                opts.instance,
+                self,
+                self.params,
+                advert,
+                opts.signing_key,
+                tcp_port=opts.tcp_port,
             )
             self.truth = TruthLog(opts.truth_log, opts.truth_rate_hz) if opts.truth_log else None
         except Exception:
@@ -216,7 +223,8 @@ class Simulation:
         assert self.endpoint is not None
         speed = self.opts.speed
         paced = math.isfinite(speed) and speed > 0
-        fds = [link.fileno() for link in self.endpoint.links]
+        # The sockets are asked for before every select(): a TCP client's may have closed.
+        fds = self.endpoint.filenos
         start = wall0 = time.perf_counter()
         sim0 = self.t
         lag_warned = False
@@ -234,12 +242,12 @@ class Simulation:
                         lag_warned = True
                     wall0, sim0 = now, self.t
                 while (remaining := target - time.perf_counter()) > 0:
-                    ready, _, _ = select.select(fds, [], [], remaining)
+                    ready, _, _ = select.select(fds(), [], [], remaining)
                     if not ready:
                         break
                     self.endpoint.poll(self.t)
             # One select() per tick is cheaper than a failing recvfrom() per socket.
-            if select.select(fds, [], [], 0)[0]:
+            if select.select(fds(), [], [], 0)[0]:
                 self.endpoint.poll(self.t)
         self.wall_elapsed = time.perf_counter() - start
 

@@ -17,9 +17,13 @@ Setpoints, as ArduCopter's source reads them:
 - SET_ATTITUDE_TARGET goes out with type_mask 7 (every body rate ignored): ArduCopter drops a
   mask that ignores only roll and pitch rate (3) as ill-defined body rates. The yaw comes from
   the quaternion alone, which the NMPC's attitude form builds at ``psi + psidot delta``.
-- Thrust: ArduCopter divides SET_ATTITUDE_TARGET thrust by the cosine of the vehicle's tilt
-  (its angle boost, ATC_ANGLE_BOOST, on by default), on top of a thrust that already is the
-  NMPC's collective thrust: the link sends ``thrust cos(tilt of q)`` while the boost is on.
+- Thrust is sent as the NMPC's collective thrust. ArduCopter divides it by the cosine of the
+  vehicle's measured tilt (its angle boost, ATC_ANGLE_BOOST, on by default), so its vertical
+  share is the thrust sent, ``1 / cos(tilt)`` more than the NMPC asked for (0.4 % at 5 deg,
+  1.5 % at 10 deg; the closed loop takes it up). Sending ``thrust cos(tilt of q)`` instead
+  cancels it only in a steady tilt: the measured tilt lags the commanded one, and against the
+  SITL's ArduCopter (which models the boost) the paper scenario then ended 0.06-0.75 m off
+  instead of 0.01 m. ATC_ANGLE_BOOST = 0 makes the thrust exactly PX4's collective thrust.
 - A velocity with an acceleration feed-forward is "this velocity now, changing at this rate":
   ArduCopter integrates the acceleration into its velocity target between messages, and its
   shaping flies a feed-forward that the velocities sent do not follow as extra velocity
@@ -34,10 +38,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from companion.link.setpoints import AttitudeSetpoint, VelocitySetpoint
+from companion.link.setpoints import VelocitySetpoint
 
 GUID_OPTIONS = "GUID_OPTIONS"
-ANGLE_BOOST = "ATC_ANGLE_BOOST"  # 1 (default): thrust / cos(tilt)
 THRUST_AS_THRUST = 8  # GUID_OPTIONS bit 3: SetAttitudeTarget_ThrustAsThrust
 NO_POSITION_XY = 16  # GUID_OPTIONS bit 4: DoNotStabilizePositionXY
 COMPANION_BITS = THRUST_AS_THRUST | NO_POSITION_XY
@@ -70,14 +73,6 @@ def takeoff_done(altitude_m: float, target_m: float) -> bool:
 def takeoff_wait_s(target_m: float, slack_s: float) -> float:
     """Local seconds to allow the climb to ``target_m`` (at the slowest assumed rate)."""
     return target_m / TAKEOFF_CLIMB_M_S + slack_s
-
-
-def unboosted(sp: AttitudeSetpoint) -> AttitudeSetpoint:
-    """``sp`` with its thrust times the cosine of the tilt of ``sp.q``, so that ArduCopter's
-    angle boost (thrust / cos(tilt)) gives back the thrust the NMPC asked for."""
-    _, x, y, _ = sp.q
-    cos_tilt = max(0.0, 1.0 - 2.0 * (x * x + y * y))  # body z . NED z
-    return AttitudeSetpoint(sp.q, sp.yaw_rate, min(1.0, max(0.0, sp.thrust * cos_tilt)))
 
 
 @dataclass(frozen=True)

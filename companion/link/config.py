@@ -16,7 +16,7 @@ import yaml
 from pymavlink.dialects.v20 import common as mavlink
 
 from companion.link.errors import LinkConfigError
-from companion.link.url import LinkUrl, UdpUrl, offset_port, parse_url
+from companion.link.url import LinkUrl, TcpUrl, UdpUrl, offset_port, parse_url
 from companion.schema import ProfileError, build, check, non_negative, positive
 
 
@@ -56,7 +56,8 @@ def _default_streams() -> dict[str, float]:
 class LinkConfig:
     """The ``link:`` section (see the module docstring for the units of rates and timeouts).
 
-    ``url``: ``udpin://HOST:PORT``, ``udpout://HOST:PORT``, ``serial:///dev/tty...:BAUD``.
+    ``url``: ``udpin://HOST:PORT``, ``udpout://HOST:PORT``, ``tcp://HOST:PORT`` (client),
+    ``serial:///dev/tty...:BAUD``.
     ``target_system``/``target_component``: the autopilot; everything else is ignored.
     ``own_system``: our system id (null: the autopilot's, as an onboard computer uses);
     ``own_component``: 191 (MAV_COMP_ID_ONBOARD_COMPUTER).
@@ -139,7 +140,7 @@ class LinkConfig:
 
 
 def with_instance(cfg: LinkConfig, n: int) -> LinkConfig:
-    """A copy for ``--instance N``: UDP port + N, target (and own) system id + N.
+    """A copy for ``--instance N``: UDP or TCP port + N, target (and own) system id + N.
 
     Matches the SITL's (and PX4 SITL's) convention that instance N is system 1+N on ports
     14540+N / 14580+N.
@@ -147,7 +148,7 @@ def with_instance(cfg: LinkConfig, n: int) -> LinkConfig:
     if n == 0:
         return cfg
     parsed = cfg.parsed_url
-    url = str(offset_port(parsed, n)) if isinstance(parsed, UdpUrl) else cfg.url
+    url = str(offset_port(parsed, n)) if isinstance(parsed, UdpUrl | TcpUrl) else cfg.url
     own = None if cfg.own_system is None else cfg.own_system + n
     out = dataclasses.replace(cfg, url=url, target_system=cfg.target_system + n, own_system=own)
     if not 1 <= out.target_system <= 255 or (own is not None and not 1 <= own <= 255):

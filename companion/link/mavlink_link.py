@@ -29,6 +29,7 @@ from companion.link.config import LinkConfig
 from companion.link.errors import (
     CommandRejectedError,
     CommandTimeoutError,
+    ConnectTimeoutError,
     LinkClosedError,
     LinkError,
     NoSetpointError,
@@ -119,8 +120,6 @@ class MavlinkLink(TelemetryWaits):
         self._param_waits: dict[str, list[asyncio.Future[float]]] = defaultdict(list)
         # ArduCopter: GUID_OPTIONS bit 3 confirmed set (None: not ArduCopter or not tried)
         self.thrust_is_thrust: bool | None = None
-        # ArduCopter: ATC_ANGLE_BOOST on (its default), so the thrust sent is unboosted
-        self.angle_boost = True
         # ArduCopter: the velocity line the current velocity setpoint is sent on, and since when
         self._line: ac.VelocityLine | None = None
         self._line_local_s = 0.0
@@ -168,7 +167,13 @@ class MavlinkLink(TelemetryWaits):
         A stream the autopilot refuses is logged, not fatal (telemetry health tells later).
         """
         await self.open()
-        await self._wait_first_heartbeat(str(self.cfg.url))
+        try:
+            await self._wait_first_heartbeat(str(self.cfg.url))
+        except ConnectTimeoutError as exc:
+            why = getattr(self._transport, "last_error", None)  # TCP: why it never connected
+            if why:
+                raise ConnectTimeoutError(f"{exc} (last: {why})") from None
+            raise
         for name, rate_hz in self.cfg.stream_rates_hz.items():
             msg_id = getattr(mavlink, f"MAVLINK_MSG_ID_{name}")
             try:
@@ -435,9 +440,7 @@ class MavlinkLink(TelemetryWaits):
         (ArduCopter: see :mod:`companion.link.arducopter`; PX4: as it is, mask 3)."""
         if arducopter(self.modes) is None:
             return sp, ATTITUDE_TYPE_MASK
-        if isinstance(sp, AttitudeSetpoint):
-            return (ac.unboosted(sp) if self.angle_boost else sp), ATTITUDE_ONLY_TYPE_MASK
-        if self._line is not None:
+        if self._line is not None and isinstance(sp, VelocitySetpoint):
             elapsed = self._elapsed_s(self._line_local_s, ap_us)
             return self._line.at(elapsed), ATTITUDE_ONLY_TYPE_MASK
         return sp, ATTITUDE_ONLY_TYPE_MASK
@@ -707,7 +710,7 @@ class MavlinkLink(TelemetryWaits):
     # ------------------------------------------------------------------ ArduCopter
     async def _arducopter_thrust_as_thrust(self) -> None:
         """Set GUID_OPTIONS bits 3 and 4: attitude thrust is thrust, velocity is velocity
-        (companion.link.arducopter); read ATC_ANGLE_BOOST."""
+        (companion.link.arducopter)."""
         try:
             current = await self.get_param(ac.GUID_OPTIONS)
             if ac.with_companion_bits(current) != int(current):
@@ -722,14 +725,6 @@ class MavlinkLink(TelemetryWaits):
         log.info("GUID_OPTIONS = %d (thrust as thrust: %s)", current, self.thrust_is_thrust)
         if not int(current) & ac.NO_POSITION_XY:
             log.warning("GUID_OPTIONS bit 4 not set: GUIDED also holds the integrated position")
-        try:
-            self.angle_boost = bool(int(await self.get_param(ac.ANGLE_BOOST)))
-        except (TimeoutError, LinkError) as exc:
-            log.warning("%s: %s; assuming its default (on)", ac.ANGLE_BOOST, exc)
-            self.angle_boost = True
-        log.info(
-            "%s on: %s (attitude thrust sent times cos(tilt))", ac.ANGLE_BOOST, self.angle_boost
-        )
 
     async def _arducopter_takeoff(self, altitude_m: float) -> None:
         if self._state.mode is not FlightMode.OFFBOARD:

@@ -82,7 +82,7 @@ from companion.link.setpoints import AttitudeSetpoint, Setpoint, hold_like
 from companion.link.state import AttitudeSink, StatusText, TelemetryDecoder, VehicleState
 from companion.link.tlog import TlogWriter
 from companion.link.udp_relay import UdpTlogRelay
-from companion.link.url import SerialUrl, UdpUrl
+from companion.link.url import SerialUrl, TcpUrl, UdpUrl
 from companion.rotations import roll_pitch_of, yaw_of
 
 log = logging.getLogger("companion.link")
@@ -101,12 +101,15 @@ ARDUCOPTER_REFUSAL = (
 
 
 def mavsdk_url(cfg: LinkConfig) -> str:
-    """The profile's link URL in MAVSDK's spelling (``udpin://``, ``udpout://``, ``serial://``)."""
+    """The profile's link URL in MAVSDK's spelling (``udpin://``, ``udpout://``, ``serial://``,
+    ``tcpout://``)."""
     url = cfg.parsed_url
     if isinstance(url, UdpUrl):
         return str(url)
     if isinstance(url, SerialUrl):
         return f"serial://{url.device}:{url.baud}"
+    if isinstance(url, TcpUrl):
+        return f"tcpout://{url.host}:{url.port}"  # MAVSDK's TCP client (it reconnects itself)
     raise LinkConfigError(f"link url '{cfg.url}' has no MAVSDK equivalent")  # pragma: no cover
 
 

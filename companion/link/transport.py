@@ -1,9 +1,10 @@
-"""Byte transports of the link on the asyncio loop: UDP datagrams, or a serial port's stream.
+"""Byte transports of the link on the asyncio loop: UDP datagrams, a serial port, a TCP stream.
 
-Neither ever blocks: UDP uses ``loop.create_datagram_endpoint``; serial opens the device
+None ever blocks: UDP uses ``loop.create_datagram_endpoint``; serial opens the device
 non-blocking, puts it in raw mode with termios and reads it with ``loop.add_reader`` (no
 pyserial). Serial baud rates are the POSIX/Linux ``termios.B<rate>`` constants (50 .. 4000000
-on Linux); an unsupported rate raises :class:`LinkConfigError` when the link opens.
+on Linux); an unsupported rate raises :class:`LinkConfigError` when the link opens. TCP is a
+client on asyncio streams that reconnects by itself (:class:`TcpTransport`).
 """
 
 from __future__ import annotations
@@ -11,16 +12,20 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import errno
+import logging
 import os
+import socket
 import termios
 from collections.abc import Callable
 from typing import Any
 
 from companion.link.errors import LinkConfigError
-from companion.link.url import LinkUrl, SerialUrl, UdpUrl
+from companion.link.url import LinkUrl, SerialUrl, TcpUrl, UdpUrl
 
 Address = tuple[str, int]
 OnData = Callable[[bytes, Address | None], None]
+
+log = logging.getLogger("companion.link")
 
 
 class Transport:
@@ -237,8 +242,135 @@ class SerialTransport(Transport):
         os.close(fd)
 
 
+class TcpTransport(Transport):
+    """A TCP client of ``url``, on asyncio streams, owning one task that connects and reads.
+
+    Reconnect behaviour: ``open`` returns at once and the task connects in the background
+    (each attempt bounded by ``connect_timeout_s``); when the connection fails, closes, errors
+    or stays silent for ``idle_timeout_s`` (every read is bounded by it: an autopilot sends a
+    HEARTBEAT at least every second), the socket is dropped and the task connects again after
+    ``retry_s``, doubling up to ``retry_max_s``, until :meth:`close`. While there is no
+    connection ``send`` returns False (the data is dropped: setpoints are re-sent anyway), and
+    so it does when more than ``max_buffer`` bytes already wait in the socket's write buffer
+    rather than queueing without bound behind a stalled peer. ``connections`` counts the
+    connections made, ``last_error`` says why the last attempt or connection ended.
+    """
+
+    datagram = False
+
+    def __init__(
+        self,
+        url: TcpUrl,
+        connect_timeout_s: float = 2.0,
+        idle_timeout_s: float = 5.0,
+        retry_s: float = 0.2,
+        retry_max_s: float = 2.0,
+        max_buffer: int = 64 * 1024,
+    ) -> None:
+        self.url = url
+        self.connect_timeout_s = connect_timeout_s
+        self.idle_timeout_s = idle_timeout_s
+        self.retry_s = retry_s
+        self.retry_max_s = retry_max_s
+        self.max_buffer = max_buffer
+        self.connections = 0
+        self.last_error: str | None = None
+        self.errors = 0
+        self._writer: asyncio.StreamWriter | None = None
+        self._task: asyncio.Task[None] | None = None
+        self._on_data: OnData | None = None
+
+    @property
+    def connected(self) -> bool:
+        return self._writer is not None and not self._writer.is_closing()
+
+    async def open(self, on_data: OnData) -> None:
+        if self._task is not None:
+            return
+        self._on_data = on_data
+        self._task = asyncio.get_running_loop().create_task(
+            self._run(), name=f"link.tcp {self.url.host}:{self.url.port}"
+        )
+
+    async def _run(self) -> None:
+        delay = self.retry_s
+        while True:
+            try:
+                async with asyncio.timeout(self.connect_timeout_s):
+                    reader, writer = await asyncio.open_connection(self.url.host, self.url.port)
+            except (OSError, TimeoutError) as exc:
+                self._note(f"connect: {exc!r}")
+                await asyncio.sleep(delay)
+                delay = min(self.retry_max_s, delay * 2.0)
+                continue
+            sock = writer.get_extra_info("socket")
+            if sock is not None:
+                # Setpoints are small and late ones are worthless: no Nagle batching.
+                with contextlib.suppress(OSError):
+                    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            self._writer = writer
+            self.connections += 1
+            delay = self.retry_s
+            log.info("tcp %s:%d connected", self.url.host, self.url.port)
+            try:
+                await self._read(reader)
+            finally:
+                self._writer = None
+                writer.close()
+                with contextlib.suppress(Exception):
+                    async with asyncio.timeout(1.0):
+                        await writer.wait_closed()
+            await asyncio.sleep(delay)
+
+    async def _read(self, reader: asyncio.StreamReader) -> None:
+        while True:
+            try:
+                async with asyncio.timeout(self.idle_timeout_s):
+                    data = await reader.read(65536)
+            except TimeoutError:
+                self._note(f"nothing received for {self.idle_timeout_s:g} s")
+                return
+            except OSError as exc:
+                self._note(f"read: {exc!r}")
+                return
+            if not data:
+                self._note("closed by the peer")
+                return
+            if self._on_data is not None:
+                self._on_data(data, None)
+
+    def _note(self, why: str) -> None:
+        if why != self.last_error:
+            log.warning("tcp %s:%d: %s", self.url.host, self.url.port, why)
+        self.last_error = why
+        self.errors += 1
+
+    def send(self, data: bytes) -> bool:
+        writer = self._writer
+        if writer is None or writer.is_closing():
+            return False
+        if writer.transport.get_write_buffer_size() > self.max_buffer:
+            return False
+        writer.write(data)
+        return True
+
+    def close(self) -> None:
+        if self._task is not None:
+            self._task.cancel()
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+
+    async def wait_closed(self) -> None:
+        task, self._task = self._task, None
+        if task is not None:
+            await asyncio.wait({task}, timeout=2.0)  # bounded; the task was cancelled
+
+
 def make_transport(url: LinkUrl) -> Transport:
     """The transport for a parsed link URL."""
     if isinstance(url, UdpUrl):
         return UdpTransport(url)
+    if isinstance(url, TcpUrl):
+        return TcpTransport(url)
     return SerialTransport(url)

@@ -5,7 +5,11 @@
 - ``udpout://HOST:PORT``: bind an ephemeral port and send to HOST:PORT (PX4 listens on 14580
   and replies to the sender);
 - ``serial:///dev/ttyAMA0:921600`` or plain ``/dev/ttyAMA0:921600``: a serial device and its
-  baud rate (bits/s); without ``:BAUD`` the default of 57600 (the usual telemetry radio) is used.
+  baud rate (bits/s); without ``:BAUD`` the default of 57600 (the usual telemetry radio) is used;
+- ``tcp://HOST:PORT`` (or MAVSDK's ``tcpout://HOST:PORT``): a TCP client of an autopilot that
+  serves MAVLink on a TCP port (ArduPilot SITL's SERIAL0 on 5760, MAVProxy's ``--out
+  tcpin:...``); a byte stream like serial, reconnected when it drops
+  (:class:`companion.link.transport.TcpTransport`).
 """
 
 from __future__ import annotations
@@ -40,7 +44,18 @@ class SerialUrl:
         return f"serial://{self.device}:{self.baud}"
 
 
-LinkUrl = UdpUrl | SerialUrl
+@dataclass(frozen=True)
+class TcpUrl:
+    """A TCP server to connect to (the autopilot listens, the companion is the client)."""
+
+    host: str
+    port: int
+
+    def __str__(self) -> str:
+        return f"tcp://{self.host}:{self.port}"
+
+
+LinkUrl = UdpUrl | SerialUrl | TcpUrl
 
 
 def _host_port(text: str, url: str) -> tuple[str, int]:
@@ -68,19 +83,24 @@ def parse_url(url: str) -> LinkUrl:
         if url.startswith("/"):
             return _serial(url, url)
         raise LinkConfigError(
-            f"link url '{url}': expected udpin://, udpout://, serial:// or a /dev path"
+            f"link url '{url}': expected udpin://, udpout://, tcp://, serial:// or a /dev path"
         )
     if scheme in ("udpin", "udpout"):
         host, port = _host_port(rest, url)
         return UdpUrl(scheme == "udpin", host, port)
+    if scheme in ("tcp", "tcpout"):
+        return TcpUrl(*_host_port(rest, url))
     if scheme == "serial":
         return _serial(rest, url)
-    raise LinkConfigError(f"link url '{url}': unknown scheme '{scheme}' (udpin, udpout, serial)")
+    raise LinkConfigError(
+        f"link url '{url}': unknown scheme '{scheme}' (udpin, udpout, tcp, serial)"
+    )
 
 
 def offset_port(url: LinkUrl, n: int) -> LinkUrl:
-    """The URL with its UDP port moved by ``n`` (``--instance N``); serial URLs are unchanged."""
-    if isinstance(url, UdpUrl):
+    """The URL with its UDP or TCP port moved by ``n`` (``--instance N``, the bundled SITL's
+    convention); serial URLs are unchanged."""
+    if isinstance(url, UdpUrl | TcpUrl):
         port = url.port + n
         if not 0 < port < 65536:
             raise LinkConfigError(f"link url '{url}': instance offset {n} gives port {port}")

@@ -24,6 +24,7 @@ from sitl.mavlink.commands import (
     _as_int,
 )
 from sitl.mavlink.params import ParamServer
+from sitl.mavlink.tcp import TcpServerLink
 from sitl.mavlink.telemetry import BUILDERS, MSG_ID_TO_NAME, StreamScheduler, WorldView
 from sitl.mavlink.udp import UdpLink, parse_host_port
 
@@ -82,6 +83,7 @@ class MavlinkEndpoint:
         params: ParamServer,
         camera: CameraAdvert | None = None,
         signing_key: bytes | None = None,
+        tcp_port: int | None = None,
     ) -> None:
         self.system_id = cfg.system_id + instance
         self.world = world
@@ -109,6 +111,18 @@ class MavlinkEndpoint:
             self.links[0]: StreamScheduler(cfg.rates_hz),
             self.links[1]: StreamScheduler(cfg.gcs_rates_hz),
         }
+        # ``--tcp-port``: the API link's streams and commands served on TCP as well, the way
+        # ArduPilot SITL serves SERIAL0 (sitl/mavlink/tcp.py).
+        self.tcp: TcpServerLink | None = None
+        if tcp_port is not None:
+            try:
+                port = 0 if tcp_port == 0 else tcp_port + instance  # 0: any free port
+                self.tcp = TcpServerLink("tcp", port, self.system_id)
+            except OSError:
+                self.close()
+                raise
+            self.links.append(self.tcp)  # type: ignore[arg-type]
+            self._streams[self.tcp] = StreamScheduler(cfg.rates_hz)  # type: ignore[index]
         if signing_key is not None:
             for link_id, link in enumerate(self.links):
                 link.enable_signing(signing_key, link_id)
@@ -137,6 +151,16 @@ class MavlinkEndpoint:
         if muted != self.links[0].muted:
             log.info("API link %s", "cut" if muted else "restored")
             self.links[0].muted = muted
+        if self.tcp is not None:
+            self.tcp.muted = muted  # the API link served on TCP is cut with it
+
+    def filenos(self) -> list[int]:
+        """Every socket a select() should wait on (TCP clients come and go)."""
+        out: list[int] = []
+        for link in self.links:
+            many = getattr(link, "filenos", None)
+            out.extend(many() if many is not None else [link.fileno()])
+        return out
 
     def publish(self, t: float) -> None:
         self._update_cut(t)

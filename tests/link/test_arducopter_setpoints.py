@@ -1,12 +1,10 @@
 """What the link sends ArduCopter instead of PX4's setpoints (pure functions, no SITL).
 
-Type mask 7 for attitude (ArduCopter drops 3), the thrust unboosted, velocity lines instead of
-the velocity due with the feed-forward, BRAKE as the hold, GUID_OPTIONS bits 3 and 4.
+Type mask 7 for attitude (ArduCopter drops 3), velocity lines instead of the velocity due with
+the feed-forward, BRAKE as the hold, GUID_OPTIONS bits 3 and 4.
 """
 
 from __future__ import annotations
-
-import math
 
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
@@ -14,7 +12,6 @@ from pymavlink.dialects.v20 import common as mavlink
 from companion.control.setpoints import attitude_target
 from companion.link.arducopter import (
     VelocityLine,
-    unboosted,
     velocity_line,
     with_companion_bits,
 )
@@ -26,7 +23,6 @@ from companion.link.setpoints import (
     AttitudeSetpoint,
     VelocitySetpoint,
     encode_setpoint,
-    quat_from_euler,
 )
 from companion.rotations import yaw_of
 from companion.schema import ProfileError, build
@@ -45,16 +41,6 @@ def test_attitude_mask_7_carries_the_yaw_in_the_quaternion():
     px4 = encode_setpoint(mav, sp, 1000, 1, 1)
     assert px4.type_mask == ATTITUDE_TYPE_MASK == 3
     assert px4.body_yaw_rate == pytest.approx(0.4)
-
-
-def test_unboosted_thrust_is_the_vertical_share():
-    tilt = math.radians(20.0)
-    sp = AttitudeSetpoint(quat_from_euler(tilt, 0.0, 0.3), 0.0, 0.55)
-    out = unboosted(sp)
-    assert out.thrust == pytest.approx(0.55 * math.cos(tilt))
-    assert out.q == sp.q
-    level = AttitudeSetpoint(quat_from_euler(0.0, 0.0, 2.0), 0.0, 0.5)
-    assert unboosted(level).thrust == pytest.approx(0.5)
 
 
 def test_velocity_line_lands_on_the_velocity_due():

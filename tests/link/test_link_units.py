@@ -83,7 +83,7 @@ def test_profile_link_section_and_instance_offset():
 @pytest.mark.parametrize(
     ("section", "key"),
     [
-        ({"url": "tcp://x:1"}, "link.url"),
+        ({"url": "http://x:1"}, "link.url"),
         ({"setpoint_rate_hz": 10}, "link.setpoint_rate_hz"),
         ({"target_system": 0}, "link.target_system"),
         ({"stream_rates_hz": {"NOT_A_MESSAGE": 5}}, "link.stream_rates_hz"),
