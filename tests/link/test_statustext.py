@@ -25,12 +25,12 @@ from companion.link.modes import Px4Modes
 from companion.link.state import TelemetryDecoder, VehicleState
 from companion.supervisor.machine import State
 
-MEASURED = "IBVS: disengaged by the GCS: holding and handing back"  # was cut at 50
+CUT_TEXT = "IBVS: disengaged by the GCS: holding and handing back"  # was cut at 50
 
 
 def test_the_daemon_sends_the_whole_reason():
-    severity, text = transition_statustext(State.STOPPING, MEASURED[len("IBVS: ") :])
-    assert text == MEASURED and len(text.encode()) > 50
+    severity, text = transition_statustext(State.STOPPING, CUT_TEXT[len("IBVS: ") :])
+    assert text == CUT_TEXT and len(text.encode()) > 50
     assert severity == mavlink.MAV_SEVERITY_INFO
     assert transition_statustext(State.LINK_LOST, "x")[0] == mavlink.MAV_SEVERITY_WARNING
 
@@ -64,7 +64,7 @@ def test_the_pymavlink_link_sends_long_texts_a_listener_reassembles():
     port = _free_udp_port()
     listener = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", dialect="common")
     cfg = dataclasses.replace(LinkConfig(), url=f"udpout://127.0.0.1:{port}", timesync_rate_hz=0)
-    texts = [MEASURED, "IBVS: short", "IBVS: " + "x" * 94, "IBVS: 0.5° " * 9]
+    texts = [CUT_TEXT, "IBVS: short", "IBVS: " + "x" * 94, "IBVS: 0.5° " * 9]
 
     async def send() -> None:
         link = MavlinkLink(cfg)
