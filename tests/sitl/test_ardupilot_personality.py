@@ -249,6 +249,15 @@ def test_guided_flies_the_acceleration_feed_forward_integrated(copter):
     assert _pos(copter).vx == pytest.approx(0.82, abs=0.12)
     _stream(copter, 4.0, lambda: copter.send_velocity(0.3, 0.0, 0.0))
     assert _pos(copter).vx == pytest.approx(0.3, abs=0.06)
+    # The lead is the shaping's, 1 / (jerk / accel) s of feed-forward: WPNAV_ACCEL doubled
+    # (taken when GUIDED starts its velocity control) doubles it.
+    _stream(copter, 3.0, lambda: copter.send_velocity(0.0, 0.0, 0.0))
+    assert _param_set(copter, "WPNAV_ACCEL", 500.0).param_value == 500.0
+    assert _set_mode(copter, BRAKE) == ACCEPTED
+    assert _set_mode(copter, GUIDED) == ACCEPTED
+    _stream(copter, 4.0, lambda: copter.send_velocity_accel((0.3, 0.0, 0.0), (1.0, 0.0, 0.0)))
+    assert _pos(copter).vx == pytest.approx(1.32, abs=0.15)
+    assert _param_set(copter, "WPNAV_ACCEL", 250.0).param_value == 250.0
     _stream(copter, 3.0, lambda: copter.send_velocity(0.0, 0.0, 0.0))
     assert abs(_pos(copter).vx) < 0.1
 
