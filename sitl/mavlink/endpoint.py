@@ -1,4 +1,5 @@
-"""The vehicle's MAVLink face: two UDP links (API and GCS), the autopilot and camera components.
+"""The vehicle's MAVLink face: two UDP links (API and GCS; the API one on TCP too with
+``--tcp-port``), the autopilot and camera components.
 
 ``poll(t)`` handles everything that arrived (commands, setpoints, parameters, time sync) and
 ``publish(t)`` sends the streams that are due. Bad input never raises: it is counted per link
