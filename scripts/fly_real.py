@@ -230,8 +230,9 @@ def _judge(res: Outcome, summary: dict[str, Any] | None, out: Path, profile: Pat
 
 
 def autopilot_version(ap: str, binary: Path) -> str:
-    """The source tree's ``git describe`` (PX4) or commit (ArduPilot), for the report."""
-    tree = binary.resolve().parents[3] if ap == "arducopter" else binary.resolve().parents[3]
+    """``git describe`` of the source tree the binary was built in (both build three levels
+    down: ``build/px4_sitl_default/bin/px4``, ``build/sitl/bin/arducopter``)."""
+    tree = binary.resolve().parents[3]
     cmd = ["git", "-C", str(tree), "describe", "--tags", "--always"]
     try:
         return subprocess.run(cmd, capture_output=True, text=True, timeout=10).stdout.strip()
@@ -248,9 +249,9 @@ def report(outcomes: list[Outcome], ap: str, version: str) -> dict[str, Any]:
         t = "-" if o.t_converge_s is None else f"{o.t_converge_s:.1f}"
         print(
             f"{d.index:3d} {d.height_m:6.2f} {d.target_ne[0]:6.2f},{d.target_ne[1]:6.2f} "
-            f"{str(o.passed):>5} {str(o.converged):>5} {o.final_pose_error_m:7.3f} "
+            f"{o.passed!s:>5} {o.converged!s:>5} {o.final_pose_error_m:7.3f} "
             f"{o.final_yaw_error_rad:6.3f} {t:>7} {o.min_v_margin:7.3f} {o.min_edge_px:6.1f} "
-            f"{str(o.target_lost):>5} {o.solve_ms_max:7.2f}  {'; '.join(o.notes)}"
+            f"{o.target_lost!s:>5} {o.solve_ms_max:7.2f}  {'; '.join(o.notes)}"
         )
     conv_t = [o.t_converge_s for o in outcomes if o.converged and o.t_converge_s is not None]
     errors = [o.final_pose_error_m for o in outcomes if math.isfinite(o.final_pose_error_m)]
@@ -298,7 +299,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     if binary is None or not binary.is_file():
         print(
-            f"fly_real: give --bin or ${ENV_BIN[args.autopilot]} (the {args.autopilot} SITL binary)",
+            f"fly_real: give --bin or ${ENV_BIN[args.autopilot]} "
+            f"(the {args.autopilot} SITL binary)",
             file=sys.stderr,
         )
         return 2
@@ -323,13 +325,15 @@ def main(argv: list[str] | None = None) -> int:
     for i in indices:
         d = draw(args.seed, i, world.camera, target, world.target.disc_radius_m)
         print(
-            f"flight {i}: takeoff to {d.height_m:.2f} m, target at {d.target_ne[0]:.2f} N {d.target_ne[1]:.2f} E",
+            f"flight {i}: takeoff to {d.height_m:.2f} m, "
+            f"target at {d.target_ne[0]:.2f} N {d.target_ne[1]:.2f} E",
             flush=True,
         )
         outcomes.append(fly_one(args, d, args.out / f"flight{i:03d}"))
         o = outcomes[-1]
         print(
-            f"  -> passed {o.passed}, error {o.final_pose_error_m:.3f} m, v margin {o.min_v_margin:.3f}, lost {o.target_lost} {o.notes}",
+            f"  -> passed {o.passed}, error {o.final_pose_error_m:.3f} m, "
+            f"v margin {o.min_v_margin:.3f}, lost {o.target_lost} {o.notes}",
             flush=True,
         )
     summary = report(outcomes, args.autopilot, autopilot_version(args.autopilot, args.bin))

@@ -15,7 +15,7 @@ from typing import Literal
 from pymavlink.dialects.v20 import common as mavlink
 
 from companion.link.errors import LinkConfigError
-from companion.link.url import LinkUrl, UdpUrl, offset_port, parse_url
+from companion.link.url import LinkUrl, TcpUrl, UdpUrl, offset_port, parse_url
 from companion.schema import ProfileError, build, check, non_negative, positive, read_document
 
 
@@ -55,7 +55,8 @@ def _default_streams() -> dict[str, float]:
 class LinkConfig:
     """The ``link:`` section (see the module docstring for the units of rates and timeouts).
 
-    ``url``: ``udpin://HOST:PORT``, ``udpout://HOST:PORT``, ``serial:///dev/tty...:BAUD``.
+    ``url``: ``udpin://HOST:PORT``, ``udpout://HOST:PORT``, ``tcp://HOST:PORT`` (client),
+    ``serial:///dev/tty...:BAUD``.
     ``target_system``/``target_component``: the autopilot; everything else is ignored.
     ``own_system``: our system id (null: the autopilot's, as an onboard computer uses);
     ``own_component``: 191 (MAV_COMP_ID_ONBOARD_COMPUTER).
@@ -70,6 +71,10 @@ class LinkConfig:
     ``backend``: ``pymavlink`` or ``mavsdk`` (MAVSDK 4, which cannot sign: no signing key).
     ``watchdog_s``: autopilot seconds a setpoint may go unrenewed in OFFBOARD before the mavsdk
     backend replaces it by a hold (MAVSDK re-sends the last setpoint forever by itself).
+    ``arducopter_hold``: the mode FlightMode.HOLD is on ArduCopter (after takeoff, at every
+    hand-back): ``brake`` (default: BRAKE holds position and altitude whatever the RC sticks
+    say) or ``loiter`` (LOITER flies the throttle stick as a climb rate: with nobody on the
+    sticks and the throttle low, the vehicle descends until it lands).
     ``mavsdk_velocity_p``: the autopilot's velocity P gains (1/s; PX4 MPC_XY_VEL_P_ACC twice,
     MPC_Z_VEL_P_ACC): MAVSDK cannot send an acceleration feed-forward with a velocity, so the
     mavsdk backend adds acceleration / gain to the velocity setpoint instead.
@@ -101,6 +106,7 @@ class LinkConfig:
     accept_unsigned: bool = False
     tlog_path: str | None = None
     backend: Literal["pymavlink", "mavsdk"] = "pymavlink"
+    arducopter_hold: Literal["brake", "loiter"] = "brake"
     watchdog_s: float = field(default=0.3, metadata=positive())
     mavsdk_velocity_p: tuple[float, float, float] = field(
         default=(1.8, 1.8, 4.0),
@@ -133,7 +139,7 @@ class LinkConfig:
 
 
 def with_instance(cfg: LinkConfig, n: int) -> LinkConfig:
-    """A copy for ``--instance N``: UDP port + N, target (and own) system id + N.
+    """A copy for ``--instance N``: UDP or TCP port + N, target (and own) system id + N.
 
     Matches the SITL's (and PX4 SITL's) convention that instance N is system 1+N on ports
     14540+N / 14580+N.
@@ -141,7 +147,7 @@ def with_instance(cfg: LinkConfig, n: int) -> LinkConfig:
     if n == 0:
         return cfg
     parsed = cfg.parsed_url
-    url = str(offset_port(parsed, n)) if isinstance(parsed, UdpUrl) else cfg.url
+    url = str(offset_port(parsed, n)) if isinstance(parsed, UdpUrl | TcpUrl) else cfg.url
     own = None if cfg.own_system is None else cfg.own_system + n
     out = dataclasses.replace(cfg, url=url, target_system=cfg.target_system + n, own_system=own)
     if not 1 <= out.target_system <= 255 or (own is not None and not 1 <= own <= 255):

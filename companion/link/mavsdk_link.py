@@ -75,14 +75,14 @@ from companion.link.errors import (
     NoSetpointError,
     ProfileMismatchError,
 )
-from companion.link.gcs import named_value_float_message, statustext_messages
+from companion.link.gcs import ascii_only, named_value_float_message, statustext_messages
 from companion.link.interface import SentSetpoint, SetpointListener
 from companion.link.modes import AutoModes, FlightMode, modes_for
 from companion.link.setpoints import AttitudeSetpoint, Setpoint, hold_like
 from companion.link.state import AttitudeSink, StatusText, TelemetryDecoder, VehicleState
 from companion.link.tlog import TlogWriter
 from companion.link.udp_relay import UdpTlogRelay
-from companion.link.url import SerialUrl, UdpUrl
+from companion.link.url import SerialUrl, TcpUrl, UdpUrl
 from companion.rotations import roll_pitch_of, yaw_of
 
 log = logging.getLogger("companion.link")
@@ -101,12 +101,15 @@ ARDUCOPTER_REFUSAL = (
 
 
 def mavsdk_url(cfg: LinkConfig) -> str:
-    """The profile's link URL in MAVSDK's spelling (``udpin://``, ``udpout://``, ``serial://``)."""
+    """The profile's link URL in MAVSDK's spelling (``udpin://``, ``udpout://``, ``serial://``,
+    ``tcpout://``)."""
     url = cfg.parsed_url
     if isinstance(url, UdpUrl):
         return str(url)
     if isinstance(url, SerialUrl):
         return f"serial://{url.device}:{url.baud}"
+    if isinstance(url, TcpUrl):
+        return f"tcpout://{url.host}:{url.port}"  # MAVSDK's TCP client (it reconnects itself)
     raise LinkConfigError(f"link url '{cfg.url}' has no MAVSDK equivalent")  # pragma: no cover
 
 
@@ -182,7 +185,7 @@ class MavsdkLink(TelemetryWaits):
             log.warning("link.tlog_path %s: no .tlog on a serial mavsdk link", cfg.tlog_path)
         self._relay: UdpTlogRelay | None = None
         self._ardupilot_seen = False  # a HEARTBEAT of the autopilot named ArduPilot
-        self.modes = modes_for(cfg.autopilot)
+        self.modes = modes_for(cfg.autopilot, cfg.arducopter_hold)
         self.clock = AutopilotClock()
         self.hover_thrust = hover_thrust
         self._state = VehicleState()
@@ -742,8 +745,9 @@ class MavsdkLink(TelemetryWaits):
         self._spawn(send(), msg.get_type().lower())
 
     def send_statustext(self, severity: int, text: str) -> None:
-        """STATUSTEXT (MAV_SEVERITY, chunked beyond 50 bytes) through ``mavlink_direct``."""
-        for msg in statustext_messages(self._encoder, severity, text):
+        """STATUSTEXT (MAV_SEVERITY, chunked beyond 50 bytes) through ``mavlink_direct``, which
+        carries the text as a JSON string: non-ASCII characters go out as ``?``."""
+        for msg in statustext_messages(self._encoder, severity, ascii_only(text)):
             self._send_direct(msg)
 
     def send_named_value_float(self, name: str, value: float) -> None:

@@ -1,5 +1,6 @@
-"""The vehicle's MAVLink face: two UDP links (API and GCS), the autopilot and camera components,
-and PX4 SIH's send-only display link (HIL_STATE_QUATERNION of the truth).
+"""The vehicle's MAVLink face: two UDP links (API and GCS; the API one on TCP too with
+``--tcp-port``), the autopilot and camera components, and PX4 SIH's send-only display link
+(HIL_STATE_QUATERNION of the truth, HIL_ACTUATOR_CONTROLS for its time).
 
 ``poll(t)`` handles everything that arrived (commands, setpoints, parameters, time sync) and
 ``publish(t)`` sends the streams that are due. Bad input never raises: it is counted per link
@@ -25,6 +26,7 @@ from sitl.mavlink.commands import (
     _as_int,
 )
 from sitl.mavlink.params import ParamServer
+from sitl.mavlink.tcp import TcpServerLink
 from sitl.mavlink.telemetry import BUILDERS, MSG_ID_TO_NAME, StreamScheduler, WorldView
 from sitl.mavlink.udp import UdpLink, parse_host_port
 
@@ -86,6 +88,7 @@ class MavlinkEndpoint:
         params: ParamServer,
         camera: CameraAdvert | None = None,
         signing_key: bytes | None = None,
+        tcp_port: int | None = None,
     ) -> None:
         self.system_id = cfg.system_id + instance
         self.world = world
@@ -134,6 +137,18 @@ class MavlinkEndpoint:
                     "HIL_STATE_QUATERNION": cfg.display_rate_hz,
                 }
             )
+        # ``--tcp-port``: the API link's streams and commands served on TCP as well, the way
+        # ArduPilot SITL serves SERIAL0 (sitl/mavlink/tcp.py).
+        self.tcp: TcpServerLink | None = None
+        if tcp_port is not None:
+            try:
+                port = 0 if tcp_port == 0 else tcp_port + instance  # 0: any free port
+                self.tcp = TcpServerLink("tcp", port, self.system_id)
+            except OSError:
+                self.close()
+                raise
+            self.links.append(self.tcp)  # type: ignore[arg-type]
+            self._streams[self.tcp] = StreamScheduler(cfg.rates_hz)  # type: ignore[index]
         if signing_key is not None:
             for link_id, link in enumerate(self.links):
                 link.enable_signing(signing_key, link_id)
@@ -164,6 +179,16 @@ class MavlinkEndpoint:
         if muted != self.links[0].muted:
             log.info("API link %s", "cut" if muted else "restored")
             self.links[0].muted = muted
+        if self.tcp is not None:
+            self.tcp.muted = muted  # the API link served on TCP is cut with it
+
+    def filenos(self) -> list[int]:
+        """Every socket a select() should wait on (TCP clients come and go)."""
+        out: list[int] = []
+        for link in self.links:
+            many = getattr(link, "filenos", None)
+            out.extend(many() if many is not None else [link.fileno()])
+        return out
 
     def publish(self, t: float) -> None:
         self._update_cut(t)
@@ -299,6 +324,10 @@ class MavlinkEndpoint:
             )
             if not ok:
                 self.dropped["rejected SET_POSITION_TARGET_LOCAL_NED"] += 1
+        elif kind == "RC_CHANNELS_OVERRIDE":
+            channels = tuple(int(getattr(msg, f"chan{i}_raw", 0)) for i in range(1, 9))
+            if not ap.rc_override(t, channels):
+                self.dropped["unhandled RC_CHANNELS_OVERRIDE"] += 1
         elif kind == "SET_MODE":
             if msg.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
                 ap.set_custom_mode(t, msg.custom_mode)

@@ -277,7 +277,6 @@ def build_hil_state_quaternion(mav: mavlink.MAVLink, w: WorldView) -> mavlink.MA
     ax, ay, az = (_int16(a / G_M_S2 * 1000.0) for a in v.specific_force_frd)
     return mav.hil_state_quaternion_encode(
         0,  # as PX4 (v1.14-1.16) sends it: the time is HIL_ACTUATOR_CONTROLS'
-
         [float(c) for c in v.quaternion],
         *v.rates_frd,
         round(lat * 1e7),
@@ -294,9 +293,7 @@ def build_hil_state_quaternion(mav: mavlink.MAVLink, w: WorldView) -> mavlink.MA
     )
 
 
-def build_hil_actuator_controls(
-    mav: mavlink.MAVLink, w: WorldView
-) -> mavlink.MAVLink_message:
+def build_hil_actuator_controls(mav: mavlink.MAVLink, w: WorldView) -> mavlink.MAVLink_message:
     """The motor commands (0..1), as PX4 SIH's display link carries them, with the time
     (us since boot) that its HIL_STATE_QUATERNION leaves out."""
     controls = [float(c) for c in w.motor_cmd][:16]

@@ -209,7 +209,7 @@ def test_px4s_untimed_truth_is_stamped_by_hil_actuator_controls() -> None:
             ap, ap.hil_actuator_controls_encode(1_766_000_000_000_000, [0.0] * 16, 0, 0)
         ),
         0.03,
-    )  # noqa: E501
+    )
     assert src.feed(roundtrip_from(ap, state), 0.04).t_s == pytest.approx(4.996)
 
 
