@@ -33,7 +33,7 @@ from companion.desired import desired_features
 from companion.estimation.velocity_aid import VelocityAid
 from companion.flight_log import FlightLog
 from companion.link.config import with_instance
-from companion.link.errors import LinkError, ProfileMismatchError
+from companion.link.errors import CommandRejectedError, LinkError, ProfileMismatchError
 from companion.link.factory import make_link
 from companion.link.interface import SentSetpoint
 from companion.link.modes import FlightMode
@@ -80,6 +80,16 @@ def _offset_port(uri: str, n: int) -> str:
     head, sep, query = uri.partition("?")
     base, _, port = head.rpartition(":")
     return f"{base}:{int(port) + n}{sep}{query}" if port.isdigit() else uri
+
+
+def _not_yet(exc: BaseException) -> bool:
+    """An arm refused by the autopilot's pre-arm checks, which pass later (PX4:
+    TEMPORARILY_REJECTED; ArduCopter: FAILED; DENIED by either while a check fails)."""
+    return isinstance(exc, CommandRejectedError) and exc.result in (
+        mavlink.MAV_RESULT_TEMPORARILY_REJECTED,
+        mavlink.MAV_RESULT_DENIED,
+        mavlink.MAV_RESULT_FAILED,
+    )
 
 
 def _percentile(values: list[float], q: float) -> float:
@@ -477,6 +487,9 @@ class Companion:
                 await coro
             except (LinkError, TimeoutError) as exc:
                 t = self.link.autopilot_time_us() or 0
+                if self.supervisor.state == State.ARMING and _not_yet(exc):
+                    self.supervisor.refused(t, f"{what} refused: {exc}")
+                    return
                 log.error("%s failed: %s", what, exc)
                 if self.supervisor.state in (State.ARMING, State.TAKING_OFF):
                     self.supervisor.failed(t, f"{what} failed: {exc}")

@@ -71,6 +71,7 @@ COMMANDING = frozenset(
     }
 )
 SEARCH_TOL_M = 0.05  # a search climb within this of its height has arrived
+ARM_RETRY_S = 2.0  # autopilot s between arm requests the autopilot refused for now
 
 
 @dataclass(frozen=True)
@@ -102,6 +103,8 @@ class Supervisor:
         self.exit_code = 0
         self._entered_us: int | None = None
         self._pending = False  # an asynchronous command is in flight
+        self._arm_retry_us = 0  # a refused arm is asked again from then (autopilot us)
+        self._refusal = ""  # the last refusal, logged once
         self._converged_since_us: int | None = None
         self._lost_since_us: int | None = None
         self._stale_since_us: int | None = None
@@ -159,6 +162,17 @@ class Supervisor:
         """The asynchronous action failed but may be tried again (OFFBOARD refused once)."""
         self._pending = False
 
+    def refused(self, t_us: int, why: str) -> None:
+        """The autopilot refused to arm for now (its pre-arm checks: PX4 answers
+        TEMPORARILY_REJECTED until its estimator is ready, about 5 s after boot; ArduCopter
+        FAILED until its EKF uses GPS, about 42 s): ask again ``ARM_RETRY_S`` later, until
+        ``step_timeout_s`` in the state."""
+        self._pending = False
+        self._arm_retry_us = t_us + int(ARM_RETRY_S * 1e6)
+        if why != self._refusal:
+            self._refusal = why
+            log.info("supervisor: %s; asking again every %.0f s", why, ARM_RETRY_S)
+
     def failed(self, t_us: int, why: str) -> None:
         """The asynchronous action failed: give up cleanly (exit non-zero) without commanding."""
         self._pending = False
@@ -213,12 +227,18 @@ class Supervisor:
                 return Action.NONE
             if not obs.armed and not obs.in_air and cfg.auto and obs.engaged:
                 self._arm_done = False
+                self._arm_retry_us = 0
+                self._refusal = ""
                 self._go(t, State.ARMING, "on the ground, profile allows arming")
                 self._pending = True
                 return Action.ARM
             return Action.NONE
 
         if s == State.ARMING:
+            if not self._pending and not self._arm_done and t >= self._arm_retry_us:
+                if self._in_state_s(t) <= cfg.step_timeout_s:
+                    self._pending = True
+                    return Action.ARM
             if self._arm_done and obs.armed:
                 self._takeoff_done = False
                 self._go(t, State.TAKING_OFF, f"armed: taking off to {cfg.takeoff_altitude_m} m")

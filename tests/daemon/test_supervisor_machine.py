@@ -59,6 +59,31 @@ def test_auto_profile_arms_takes_off_primes_and_servos():
     assert (first_offboard - first_hold) * TICK_US / 1e6 >= 1.0
 
 
+def test_an_arm_refused_for_now_is_asked_again_until_the_step_timeout():
+    # PX4 answers TEMPORARILY_REJECTED for ~5 s after boot, ArduCopter FAILED for ~42 s.
+    d = Driver(SupervisorConfig(auto=True, step_timeout_s=10.0))
+    d.tick()
+    assert d.tick() == Action.ARM
+    d.sup.refused(d.t, "arm refused: pre-arm checks")
+    assert d.sup.state == State.ARMING
+    asked = []
+    for _ in range(45):  # 4.5 s: asked again every 2 s
+        asked.append(d.tick())
+        if asked[-1] == Action.ARM and len(asked) < 40:
+            d.sup.refused(d.t, "arm refused: pre-arm checks")
+    assert asked.count(Action.ARM) == 2 and asked.index(Action.ARM) == 19
+    d.sup.done()
+    assert d.tick(armed=True) == Action.TAKEOFF and d.sup.state == State.TAKING_OFF
+    # Refused until the step timeout: then it gives up, exit 1.
+    d = Driver(SupervisorConfig(auto=True, step_timeout_s=5.0))
+    d.tick()
+    for _ in range(80):
+        if d.tick() == Action.ARM:
+            d.sup.refused(d.t, "arm refused: pre-arm checks")
+    assert d.sup.state == State.DONE and d.sup.exit_code == 1
+    assert d.actions.count(Action.ARM) == 3  # at 0, 2 and 4 s of the 5 s step
+
+
 def test_without_auto_it_never_arms_nor_takes_over():
     d = Driver(SupervisorConfig(auto=False))
     d.tick(20)
