@@ -235,10 +235,10 @@ class Supervisor:
             return Action.NONE
 
         if s == State.ARMING:
-            if not self._pending and not self._arm_done and t >= self._arm_retry_us:
-                if self._in_state_s(t) <= cfg.step_timeout_s:
-                    self._pending = True
-                    return Action.ARM
+            asking = not self._pending and not self._arm_done and t >= self._arm_retry_us
+            if asking and self._in_state_s(t) <= cfg.step_timeout_s:
+                self._pending = True
+                return Action.ARM
             if self._arm_done and obs.armed:
                 self._takeoff_done = False
                 self._go(t, State.TAKING_OFF, f"armed: taking off to {cfg.takeoff_altitude_m} m")
