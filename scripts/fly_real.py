@@ -43,6 +43,7 @@ sys.path.insert(0, str(ROOT / "scripts"))
 
 import numpy as np  # noqa: E402
 import real_autopilots as ra  # noqa: E402
+import yaml  # noqa: E402
 from flightlib import _Proc, derived_profile, terminate, transition_time  # noqa: E402
 
 from sitl.judge import judge  # noqa: E402
@@ -144,6 +145,9 @@ def fly_one(args: argparse.Namespace, d: Draw, out: Path) -> Outcome:
     }
     if args.output:
         changes["control.output.mode"] = args.output
+    for item in args.set:
+        key, _, value = item.partition("=")
+        changes[key] = yaml.safe_load(value)
     profile = derived_profile(out, changes, base=args.profile)
     truth = out / "truth.csv"
     procs: list[subprocess.Popen[Any]] = []
@@ -152,6 +156,10 @@ def fly_one(args: argparse.Namespace, d: Draw, out: Path) -> Outcome:
     try:
         autopilot = ra.start(ap, out / "autopilot")
         procs.append(autopilot)
+        if args.param:
+            ra.set_px4_params(
+                args.bin, out / "autopilot", dict(p.split("=", 1) for p in args.param)
+            )
         follower = _Proc(
             "camera", ra.follower_cmd(ap, profile, truth, d.target_ne), out / "camera.out", False
         )
@@ -195,8 +203,6 @@ def fly_one(args: argparse.Namespace, d: Draw, out: Path) -> Outcome:
 
 
 def _judge(res: Outcome, summary: dict[str, Any] | None, out: Path, profile: Path) -> Outcome:
-    import yaml
-
     if summary is None or not (out / "truth.csv").exists():
         res.notes.append("no companion summary or no truth")
         return res
@@ -289,6 +295,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=ROOT / "logs" / "real")
     p.add_argument("--flight-timeout", type=float, default=150.0, help="wall s per flight")
     p.add_argument("--echo", action="store_true", help="show the companion's log")
+    p.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="PX4: set a parameter at boot (px4-param), e.g. EKF2_MAG_TYPE=1",
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a key of the profile, e.g. servo.attitude_lag_s=0.15",
+    )
     return p
 
 

@@ -20,6 +20,7 @@ import socket
 import struct
 import subprocess
 import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -104,6 +105,26 @@ def start(ap: Autopilot, workdir: Path) -> subprocess.Popen[bytes]:
     )
 
 
+def set_px4_params(
+    binary: Path, workdir: Path, params: dict[str, str], timeout_s: float = 15.0
+) -> None:
+    """Set PX4 parameters through its own shell client (``px4-param set``, beside ``px4``),
+    retried until the daemon it talks to is up; raises RuntimeError after ``timeout_s``."""
+    client = binary.resolve().parent / "px4-param"
+    for name, value in params.items():
+        end = time.monotonic() + timeout_s
+        while True:
+            proc = subprocess.run(
+                [str(client), "set", name, value], cwd=workdir, capture_output=True, text=True,
+                timeout=10, check=False,
+            )  # fmt: skip
+            if proc.returncode == 0:
+                break
+            if time.monotonic() > end:
+                raise RuntimeError(f"px4-param set {name} {value}: {proc.stdout}{proc.stderr}")
+            time.sleep(0.5)
+
+
 def follower_cmd(
     ap: Autopilot, profile: Path, truth: Path, target_ne: tuple[float, float]
 ) -> list[str]:
@@ -111,7 +132,7 @@ def follower_cmd(
     cmd = [
         sys.executable, "-m", "sitl", "camera", "--profile", str(profile),
         "--follow", ap.follow_url, "--source", ap.source, "--truth-log", str(truth),
-        "--target-ned", f"{target_ne[0]:.4f},{target_ne[1]:.4f}",
+        f"--target-ned={target_ne[0]:.4f},{target_ne[1]:.4f}",
     ]  # fmt: skip
     if ap.status_url is not None:
         cmd += ["--status", ap.status_url]
