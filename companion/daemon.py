@@ -27,9 +27,11 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from companion.control import design as design_file
+from companion.control.model import step_numpy
 from companion.control.nmpc import RobustNMPC, SolveResult
 from companion.control.setpoints import rz, thrust_per_mass
 from companion.desired import desired_features
+from companion.estimation.disturbance import DisturbanceObserver
 from companion.estimation.velocity_aid import VelocityAid
 from companion.flight_log import FlightLog
 from companion.link.config import with_instance
@@ -197,10 +199,14 @@ class Companion:
         self._new_feature = False
         self._feature_event = asyncio.Event()
         self._last_frame_number: int | None = None
-        self._last_u = np.zeros(4)
+        self._last_u = np.zeros(4)  # the NMPC's input acting now
+        self._last_sent = np.zeros(4)  # what was sent for it
         sv = profile.servo
         self._vertical = VerticalLag(sv.thrust_lag_s, sv.actuation_delay_s)
         self._aid = VelocityAid(sv.velocity_aid, profile.desired.height_m)
+        self._disturbance = DisturbanceObserver(sv.disturbance)
+        self._sent_h_ned = np.zeros(3)  # the acceleration last sent (m/s^2, NED), since
+        self._sent_us: int | None = None
         self._last_result: SolveResult | None = None
         self._solving: asyncio.Future[SolveResult] | None = None
         self._last_result_us = 0
@@ -332,9 +338,11 @@ class Companion:
                 self._solver_pool.submit(self.nmpc.reset)
             self._last_result = None
             self._last_u = np.zeros(4)
+            self._last_sent = np.zeros(4)
             self._vertical.reset()
             if new == State.PRIMING:
                 self._aid.reset()  # a new engagement: the error is measured afresh
+                self._disturbance.reset()
             if self._follower is not None:
                 self._follower.cancel()
                 self._follower = None
@@ -435,11 +443,23 @@ class Companion:
             if not self.link.healthy():
                 await asyncio.sleep(0.05)  # telemetry is stale: tick on the wall clock
 
+    def _converging(self) -> bool:
+        """The last solve's state is in the terminal set, its image moments within
+        ``servo.converged_tolerance`` of the reference (the pose is reached, not only x inside
+        Omega(eps)) and the disturbance estimate settled."""
+        res = self._last_result
+        if res is None or not res.in_terminal_set or res.x_pred is None or self.nmpc is None:
+            return False
+        off = np.abs(res.x_pred[0, :4] - self.nmpc.x_ref[:4])
+        return bool(off.max() <= self.profile.servo.converged_tolerance) and (
+            self._disturbance.settled
+        )
+
     def _observation(self, now_us: int) -> Observation:
         st = self.link.state
         feat = self._feature
         age = None if feat is None else (now_us - feat.capture_time_us) / 1e6
-        in_set = bool(self._last_result is not None and self._last_result.in_terminal_set)
+        in_set = self._converging()
         return Observation(
             t_us=now_us,
             link_healthy=self.link.healthy(),
@@ -533,7 +553,7 @@ class Companion:
             z = cfg.desired.height_m
             x[:4] = self._bridged_features(feat, yaw, now_us)
             sv = cfg.servo
-            tpm = thrust_per_mass(self._last_u)
+            tpm = thrust_per_mass(self._last_sent)
             a_now = measured_accel_v(st.attitude.q, yaw, tpm)
             a_now[2] = self._vertical.at(now_us)
             window_us = round(sv.velocity_window_s * 1e6)
@@ -547,10 +567,11 @@ class Companion:
             history = [(a.time_us, a.q) for a in recent][::-1]
             jerk = horizontal_jerk_v(history, yaw, tpm)
             v_age_s = (now_us - (st.velocity_time_us or now_us)) / 1e6
-            x = predict_settled(
-                x, self._last_u, a_now, tau, sv.actuation_delay_s, z, v_age_s, jerk, tau2
-            )
-        result, late = await self._solve(x, now_us)
+            x = predict_settled(x, self._last_u, a_now, tau, 0.0, z, v_age_s, jerk, tau2)
+        self._observe_disturbance(now_us, rz(yaw) @ x[4:7])
+        if cfg.servo.predict_latency and cfg.servo.actuation_delay_s > 0:
+            x = step_numpy(x, self._last_u, cfg.desired.height_m, cfg.servo.actuation_delay_s, 2)
+        result, late = await self._solve(x, now_us, self._input_offset(yaw))
         solved_us = self.link.autopilot_time_us()
         if result is not None:
             st_ = self.stats
@@ -571,10 +592,10 @@ class Companion:
             u = result.u
             self._last_result = result
             self._last_result_us = now_us
-        self._apply_input(t_us, u)
+        sent = self._apply_input(t_us, u, yaw)
         # A velocity target starts from the measured velocity: the autopilot's velocity loop
         # closes on that, not on the NMPC's lag-settled one.
-        sp = self._setpoint(u, x_measured, yaw)
+        sp = self._setpoint(u, sent, x_measured, yaw)
         # Latency is that of a tick a new frame triggered; a tick on the deadline or at a
         # transition (the first servo tick) flies the last features but waited for no frame.
         if self._tick_on_frame and feat.frame_number != self._last_solved_frame:
@@ -605,10 +626,10 @@ class Companion:
                 "vx": x[4],
                 "vy": x[5],
                 "vz": x[6],
-                "u1": float(u[0]),
-                "u2": float(u[1]),
-                "u3": float(u[2]),
-                "u4": float(u[3]),
+                "u1": float(sent[0]),
+                "u2": float(sent[1]),
+                "u3": float(sent[2]),
+                "u4": float(sent[3]),
                 "solve_ms": result.solve_time_s * 1e3 if result else math.nan,
                 "status": str(result.status) if result else "busy",
                 "iterations": result.iterations if result else "",
@@ -646,12 +667,15 @@ class Companion:
         feat, st = self._feature, self.link.state
         if feat is None or feat.s is None or st.velocity_ned is None or st.attitude is None:
             return
-        x = state_vector(feat.s, self._velocity_ned(), yaw_of(st.attitude.q))
-        result, _ = await self._solve(x, now_us)
+        yaw = yaw_of(st.attitude.q)
+        x = state_vector(feat.s, self._velocity_ned(), yaw)
+        result, _ = await self._solve(x, now_us, self._input_offset(yaw))
         if result is not None:
             self._solver_failures = self._solver_failures + 1 if result.used_fallback else 0
 
-    async def _solve(self, x: np.ndarray, now_us: int) -> tuple[SolveResult | None, bool]:
+    async def _solve(
+        self, x: np.ndarray, now_us: int, u_offset: np.ndarray
+    ) -> tuple[SolveResult | None, bool]:
         """Solve in the worker; (result, late). A solve over the late threshold is late: the
         loop goes on without it (its plan still warms the next solve, so under a starved CPU
         the solves still converge). The NMPC ends every solve within SOLVE_BUDGET of the
@@ -669,7 +693,9 @@ class Companion:
         rate = max(self.link.clock.rate, 1e-3)  # autopilot s per local s
         budget = cfg.servo.late_fraction * cfg.control.delta_s / rate
         limit = SOLVE_BUDGET * cfg.control.delta_s / rate
-        fut = loop.run_in_executor(self._solver_pool, self.nmpc.solve, x, now_us / 1e6, limit)
+        fut = loop.run_in_executor(
+            self._solver_pool, self.nmpc.solve, x, now_us / 1e6, limit, u_offset
+        )
         self._solving = fut
         try:
             async with asyncio.timeout(max(budget, 0.002)):
@@ -701,8 +727,8 @@ class Companion:
             yaw = yaw_of(st.attitude.q)
             x = state_vector(self._feature.s, self._velocity_ned(), yaw)
             u = np.asarray(u_pred[k], dtype=float)
-            self._apply_input(t0_us + int(k * delta_us), u)
-            self.link.set_setpoint(self._setpoint(u, x, yaw))
+            sent = self._apply_input(t0_us + int(k * delta_us), u, yaw)
+            self.link.set_setpoint(self._setpoint(u, sent, x, yaw))
 
     def _bridged_features(self, feat: FeatureResult, yaw_now: float, now_us: int) -> np.ndarray:
         """The frame's s brought from its capture time to ``now_us`` with the autopilot's
@@ -716,20 +742,51 @@ class Companion:
         dp -= self._aid.error * max(now_us - feat.capture_time_us, 0) / 1e6
         return bridge_features(feat.s, dp, yaw_then, yaw_now, self.profile.desired.height_m)
 
-    def _apply_input(self, t_us: int, u: np.ndarray) -> None:
-        """``u`` is what the vehicle is commanded from ``t_us`` (autopilot time) on."""
-        self._last_u = np.asarray(u, dtype=float)
-        self._vertical.command(t_us, float(self._last_u[2]))
+    def _input_offset(self, yaw: float) -> np.ndarray:
+        """(4,): the disturbance estimate in V (m/s^2) and no yaw rate: the NMPC's input box
+        is shifted by it, and the servo sends the NMPC's input less it."""
+        return np.concatenate([rz(yaw).T @ self._disturbance.estimate, [0.0]])
 
-    def _setpoint(self, u: np.ndarray, x: np.ndarray, yaw: float) -> Setpoint:
-        """The link setpoint of input ``u`` in the profile's output mode, from ``x`` with the
-        true velocity; a velocity target is capped at the NMPC's own velocity bound and sent
-        in the autopilot's terms (its estimate's measured error added back)."""
+    def _sent(self, u: np.ndarray, yaw: float) -> np.ndarray:
+        """What the vehicle is sent for the NMPC's input ``u``: ``u`` less the disturbance
+        estimate (the vehicle then moves as the NMPC's model says), saturated to U."""
+        assert self.nmpc is not None
+        return np.clip(np.asarray(u, dtype=float) - self._input_offset(yaw), -self.nmpc.u_max,
+                       self.nmpc.u_max)  # fmt: skip
+
+    def _integrate_sent(self, t_us: int) -> None:
+        if self._sent_us is not None:
+            self._disturbance.commanded(self._sent_h_ned, (t_us - self._sent_us) / 1e6)
+        self._sent_us = t_us
+
+    def _observe_disturbance(self, t_us: int, w_ned: np.ndarray) -> None:
+        """A tick's settled velocity (m/s, NED) for the disturbance observer."""
+        self._integrate_sent(t_us)
+        self._disturbance.update(t_us, w_ned)
+
+    def _apply_input(self, t_us: int, u: np.ndarray, yaw: float) -> np.ndarray:
+        """The NMPC's input ``u`` is commanded from ``t_us`` (autopilot time) on; returns what
+        is sent for it (:meth:`_sent`)."""
+        self._last_u = np.asarray(u, dtype=float)
+        sent = self._sent(self._last_u, yaw)
+        self._last_sent = sent
+        self._vertical.command(t_us, float(sent[2]))
+        self._integrate_sent(t_us)
+        self._sent_h_ned = rz(yaw) @ sent[:3]
+        return sent
+
+    def _setpoint(self, u: np.ndarray, sent: np.ndarray, x: np.ndarray, yaw: float) -> Setpoint:
+        """The link setpoint of the NMPC's input ``u``, ``sent`` for it (:meth:`_sent`), in the
+        profile's output mode, from ``x`` with the true velocity: the attitude and the
+        acceleration feed-forward are ``sent``'s, the velocity target moves by ``u`` (the
+        true velocity's change, disturbance included); it is capped at the NMPC's own
+        velocity bound and sent in the autopilot's terms (its estimate's measured error
+        added back)."""
         c = self.profile.control
         v_max = np.asarray(c.bounds.v_max, dtype=float)
         error_v = rz(yaw).T @ self._aid.error
         return setpoint_for(
-            u, x, yaw, c.output.mode, c.delta_s, c.output.hover_thrust, v_max, error_v
+            sent, x, yaw, c.output.mode, c.delta_s, c.output.hover_thrust, v_max, error_v, u
         )
 
     def _plan_input(self, x: np.ndarray, now_us: int) -> np.ndarray:
@@ -761,6 +818,8 @@ class Companion:
             "xerr_P": math.sqrt(max(float(e @ self.nmpc.design.P @ e), 0.0)),
             "solve_ms": result.solve_time_s * 1e3,
         }
+        d = self._disturbance.estimate
+        values.update({"dist_n": d[0], "dist_e": d[1], "dist_d": d[2]})
         for name, value in values.items():
             self.link.send_named_value_float(name, float(value))
 
@@ -790,6 +849,7 @@ class Companion:
         row["frames_received"] = self.stats.frames
         row["frames_valid"] = self.stats.frames_valid
         row["verr_n"], row["verr_e"], row["verr_d"] = self._aid.error.tolist()
+        row["dist_n"], row["dist_e"], row["dist_d"] = self._disturbance.estimate.tolist()
         self.flight_log.write(row)
 
     def _finish(self) -> None:

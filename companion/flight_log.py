@@ -1,15 +1,16 @@
 """The companion's flight log: one CSV row per control tick, on the autopilot's clock.
 
 Columns: ``t`` (s, autopilot time), ``state`` and ``action`` of the supervisor, ``s1..s4``
-(features used, after latency prediction), ``vx vy vz`` (m/s, V), ``u1..u4`` (h in m/s^2 V,
-psidot rad/s; empty when not servoing), ``solve_ms``, ``status``, ``iterations``,
+(features used, after latency prediction), ``vx vy vz`` (m/s, V), ``u1..u4`` (the input sent:
+h in m/s^2 V, the NMPC's less the disturbance estimate, and psidot rad/s; empty when not
+servoing), ``solve_ms``, ``status``, ``iterations``,
 ``in_terminal_set``, ``fallback``, ``late``, ``feature_age_s``, ``frame``, ``roll pitch yaw``
 (rad, attitude at the tick), ``x y z`` (m, NED, the autopilot's position estimate),
 ``frames_received frames_valid`` (running counts), ``verr_n verr_e verr_d`` (m/s, NED: the
-autopilot's velocity error as the frames measure it, taken off its estimates), ``x_pred`` (the
-NMPC's predicted
-trajectory, N+1 states "s1:s2:s3:s4:vx:vy:vz" joined by ";") and ``points`` (detected
-pixels of the frame used, "c:r;c:r...").
+autopilot's velocity error as the frames measure it, taken off its estimates), ``dist_n dist_e
+dist_d`` (m/s^2, NED: the disturbance estimate the inputs sent are corrected by), ``x_pred``
+(the NMPC's predicted trajectory, N+1 states "s1:s2:s3:s4:vx:vy:vz" joined by ";") and
+``points`` (detected pixels of the frame used, "c:r;c:r...").
 """
 
 from __future__ import annotations
@@ -54,6 +55,9 @@ COLUMNS = (
     "verr_n",
     "verr_e",
     "verr_d",
+    "dist_n",
+    "dist_e",
+    "dist_d",
     "x_pred",
     "points",
 )

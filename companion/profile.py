@@ -12,6 +12,7 @@ from pathlib import Path
 
 from companion.control.config import ControlConfig, load_control_profile
 from companion.desired import DesiredConfig
+from companion.estimation.disturbance import DisturbanceConfig
 from companion.estimation.velocity_aid import VelocityAidConfig
 from companion.link.config import LinkConfig, load_link_config
 from companion.schema import ProfileError, build, non_negative, read_document
@@ -55,6 +56,12 @@ class ServoConfig:
     ``status_rate_hz``: NAMED_VALUE_FLOAT / log rate to the GCS.
     ``velocity_aid``: the autopilot's velocity error measured from the frames
     (:mod:`companion.estimation.velocity_aid`), taken off every velocity the servo uses.
+    ``disturbance``: the disturbance acceleration estimated from the settled velocity and the
+    inputs sent (:mod:`companion.estimation.disturbance`); the servo sends the NMPC's input
+    less it (offset-free), and the NMPC's input box is shifted by it.
+    ``converged_tolerance``: converged means inside the terminal set with every image moment
+    within this of the reference (s1..s3 in units of z*: 0.02 is 2 cm at z* = 1 m; s4 in rad)
+    and the disturbance estimate settled, for ``supervisor.converged_dwell_s``.
     """
 
     predict_latency: bool = True
@@ -67,6 +74,8 @@ class ServoConfig:
     prepare_next_solve: bool = True
     status_rate_hz: float = field(default=2.0, metadata=non_negative())
     velocity_aid: VelocityAidConfig = field(default_factory=VelocityAidConfig)
+    disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
+    converged_tolerance: float = field(default=0.02, metadata=non_negative())
 
 
 @dataclass(frozen=True)

@@ -248,15 +248,19 @@ def setpoint_for(
     hover_thrust: float,
     v_max: np.ndarray | None = None,
     v_error_v: np.ndarray | None = None,
+    u_moves: np.ndarray | None = None,
 ) -> Setpoint:
     """The link setpoint of NMPC input u = (h (m/s^2, V), psidot (rad/s)) (docs/model.md
     section 5); ``v_max`` (m/s, V) caps a velocity target and ``v_error_v`` (m/s, V) is the
-    autopilot's velocity error when ``x`` has the true velocity (:func:`velocity_target`)."""
+    autopilot's velocity error when ``x`` has the true velocity (:func:`velocity_target`);
+    ``u_moves``: the input the velocity target moves by, when it is not ``u`` (``u`` is then
+    what the vehicle is sent, the NMPC's input less a disturbance estimate)."""
     h, psidot = np.asarray(u[:3], dtype=float), float(u[3])
     if mode == "attitude":
         a = attitude_target(h, psidot, yaw, delta_s, hover_thrust)
         return AttitudeSetpoint(a.q, a.yaw_rate, a.thrust_normalized)
-    v = velocity_target(h, psidot, yaw, x[4:7], delta_s, v_max, v_error_v)
+    h_moves = h if u_moves is None else np.asarray(u_moves[:3], dtype=float)
+    v = velocity_target(h_moves, psidot, yaw, x[4:7], delta_s, v_max, v_error_v, h)
     return VelocitySetpoint(
         tuple(float(c) for c in v.v_ned),  # type: ignore[arg-type]
         tuple(float(c) for c in v.accel_ned),  # type: ignore[arg-type]

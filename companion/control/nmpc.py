@@ -1151,6 +1151,10 @@ class RobustNMPC:
             )
         self.u_max = config.bounds.u_max
         self._u_min = -self.u_max
+        # The input box of a solve, |u - offset| <= u_max (solve(u_offset=)): NMPC inputs
+        # the servo sends less a disturbance estimate.
+        self._u_lo, self._u_hi = -self.u_max.copy(), self.u_max.copy()
+        self._u_offset = np.zeros(NU)
         cfg = config.solver
         hpipm = cfg.method == "sqpmethod" and "hpipm" in (cfg.qpsol, cfg.backup_qpsol)
         self.problem = _Problem(
@@ -1314,7 +1318,7 @@ class RobustNMPC:
         """``K (x - xr)`` saturated to U (zero input if x is not finite)."""
         if not np.all(np.isfinite(x)):
             return np.zeros(NU)
-        return self.design.feedback(x, self.u_max, self.x_ref)
+        return np.clip(self.design.feedback(x, self.u_max, self.x_ref), self._u_lo, self._u_hi)
 
     def _fallback(self, x: np.ndarray, steps: int) -> tuple[np.ndarray, str]:
         """The last plan's input for now if it still covers now (the candidate solution of
@@ -1322,7 +1326,7 @@ class RobustNMPC:
         plan = self._plan_u
         if plan is not None and 0 <= steps < plan.shape[0]:
             self._plan_u = plan[steps:]
-            return np.clip(plan[steps], -self.u_max, self.u_max), "shifted_plan"
+            return np.clip(plan[steps], self._u_lo, self._u_hi), "shifted_plan"
         self._plan_u = None
         if not np.all(np.isfinite(x)):
             return np.zeros(NU), "zero"
@@ -1422,7 +1426,7 @@ class RobustNMPC:
         w, x0 = ca.SX.sym("w", lay.nw), ca.SX.sym("x0", NX)
         xs = ca.horzcat(x0, ca.reshape(w[self._xi.tolist()], NX, lay.n))
         us = ca.reshape(w[self._ui.tolist()], NU, lay.n)
-        u0 = ca.fmin(ca.fmax(us[:, 0], self._u_min), self.u_max)
+        u0 = us[:, 0]  # saturated to this solve's input box by _readout
         e = w[self._xn.start : self._xn.stop] - self.x_ref
         vis = lay.vis_slack_index
         slack = ca.fmax(ca.mmax(w[vis.start : vis.stop]), 0) if lay.n_vis_slack else ca.SX(0)
@@ -1457,7 +1461,7 @@ class RobustNMPC:
         value, slack = out["values"].tolist()
         # CasADi stores matrices column-major: column k is x_k (u_k).
         xs, us = out["xs"].reshape(-1, NX).copy(), out["us"].reshape(-1, NU).copy()
-        return xs, us, out["u0"].copy(), value, slack
+        return xs, us, np.clip(out["u0"], self._u_lo, self._u_hi), value, slack
 
     def _shift_warm_start(self, steps: int) -> None:
         """Shift the previous solution and multipliers ``steps`` stages earlier."""
@@ -1504,6 +1508,24 @@ class RobustNMPC:
         self._write_state_bounds(b[1:].ravel())
         self._relaxed = True
 
+    def _bound_inputs(self, offset: np.ndarray) -> None:
+        """|u_k - ``offset``| <= u_max for u_0..u_{N-1} in every backend's arguments (and the
+        box :meth:`_usable` checks against), written only when the offset changed."""
+        offset = np.asarray(offset, dtype=float).reshape(NU)
+        if not np.all(np.isfinite(offset)):
+            raise ValueError(f"input offset {offset} is not finite")
+        if np.array_equal(offset, self._u_offset):
+            return
+        self._u_offset = offset.copy()
+        self._u_lo, self._u_hi = offset - self.u_max, offset + self.u_max
+        lo, hi = np.tile(self._u_lo, self.layout.n), np.tile(self._u_hi, self.layout.n)
+        for backend in (self.backend, self.backup, self.rescue):
+            if backend is not None:
+                backend.args["lbx"][self._ui] = lo
+                backend.args["ubx"][self._ui] = hi
+        self._mid_w[self._ui] = np.tile(offset, self.layout.n)
+        self._half_w[self._ui] = np.tile(self.u_max, self.layout.n)
+
     def _write_state_bounds(self, ub: np.ndarray) -> None:
         """|x_k| <= ``ub`` (x_1..x_N stacked) in every backend's arguments and in the box
         :meth:`_usable` checks against."""
@@ -1520,17 +1542,29 @@ class RobustNMPC:
 
     # ---------------------------------------------------------------- the step
     def solve(
-        self, x: np.ndarray, t_s: float | None = None, budget_s: float | None = None
+        self,
+        x: np.ndarray,
+        t_s: float | None = None,
+        budget_s: float | None = None,
+        u_offset: np.ndarray | None = None,
     ) -> SolveResult:
         """One step of Algorithm 1 from the measured state ``x`` (7,) at time ``t_s`` (s).
 
         ``budget_s``: wall time (s) the solve may take, at most ``solver.time_limit_s`` (the
         default): no attempt starts after it and IPOPT stops at it (an SQP attempt is bounded
-        by its iterations). Never raises: on any failure the result carries the fallback input.
+        by its iterations). ``u_offset`` (4,): the input box of this solve is
+        ``|u - u_offset| <= u_max`` (the servo sends ``u - u_offset``: a disturbance estimate,
+        m/s^2 in V, and 0 for the yaw rate). Never raises: on any failure the result carries
+        the fallback input.
         """
         t0 = time.perf_counter()
         limit = self.config.solver.time_limit_s
         self._deadline = t0 + (limit if budget_s is None else min(budget_s, limit))
+        try:
+            self._bound_inputs(np.zeros(NU) if u_offset is None else u_offset)
+        except ValueError:
+            log.exception("bad input offset; solving with none")
+            self._bound_inputs(np.zeros(NU))
         try:
             return self._solve(np.asarray(x, dtype=float).reshape(-1), t_s, t0)
         except Exception as exc:  # the control loop must keep going, whatever happened
@@ -1630,7 +1664,7 @@ class RobustNMPC:
             self._have_warm = False
             self._plan_u = None
             return SolveResult(
-                u=us[0].copy(),
+                u=np.clip(us[0], self._u_lo, self._u_hi),
                 x_pred=xs,
                 u_pred=us,
                 status=SolveStatus.DUAL_MODE,

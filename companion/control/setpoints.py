@@ -100,13 +100,16 @@ def velocity_target(
     delta: float,
     v_max: np.ndarray | None = None,
     v_error_v: np.ndarray | None = None,
+    h_ff: np.ndarray | None = None,
 ) -> VelocityTarget:
     """Velocity form: ``v_d^v = v^v + f_v(v^v, h, psidot) delta`` sent as ``Rz(psi) v_d^v`` with
     feed-forward ``Rz(psi) h`` (NED).
 
     ``v_error_v`` (m/s, V): the autopilot's own velocity error, when ``v_v`` is the true
     velocity: the target is sent in the autopilot's terms, ``v_d + v_error`` (its loop closes on
-    its estimate), after the cap below, so the cap bounds the true velocity.
+    its estimate), after the cap below, so the cap bounds the true velocity. ``h_ff`` (m/s^2,
+    V): the feed-forward, when it is not ``h`` (the acceleration sent, ``h`` less a
+    disturbance estimate, while the velocity moves by ``h``).
 
     With ``v_max`` (m/s, V, per axis) each axis of ``v_d^v`` is clipped to ``+-v_max`` and, on a
     clipped axis, a feed-forward pushing further out is dropped: the autopilot's velocity loop
@@ -117,7 +120,7 @@ def velocity_target(
     v = np.asarray(v_v, dtype=float)
     f_v = np.array([psidot * v[1] + h[0], -psidot * v[0] + h[1], h[2]])
     v_d = v + f_v * delta
-    ff = h.copy()
+    ff = h.copy() if h_ff is None else np.asarray(h_ff, dtype=float).copy()
     if v_max is not None:
         lim = np.asarray(v_max, dtype=float)
         clipped = np.abs(v_d) > lim
