@@ -27,7 +27,7 @@ sitl:
 
 # ---------------------------------------------------------------- companion sections
 desired:
-  height_m: 1.0                # z*: the paper's desired pose (0, 0, -1), yaw 0
+  height_m: 1.35               # z*: the paper's experiment's desired height
   yaw_rad: 0.0
   a_star_m2: null              # computed from the target geometry (3.2144e-6 m^2)
 
@@ -55,48 +55,40 @@ vision:                        # pixel sizes below are in streamed (binned) pixe
     max_extrapolation_s: 0.05
 
 # ---------------------------------------------------------------- control (robust NMPC)
-control:
-  design_file: design/sitl.json   # written by `companion design --profile config/sitl.yaml`
-  horizon_s: 0.4                  # T
-  delta_s: 0.1                    # sampling interval delta
-  substeps: 2                     # RK4 sub-steps per interval in the prediction
-  w_bar: 0.015                    # disturbance bound (2-norm)
+control:                        # the paper's experiment tuning (docs/model.md section 8)
+  design_file: design/px4-sih.json   # companion design --profile config/px4-sih.yaml --out config/design/px4-sih.json
+  horizon_s: 0.4                # T
+  delta_s: 0.1                  # delta
+  substeps: 2
+  w_bar: 0.015
   weights:
-    q_diag: [100, 100, 100, 100, 100, 100, 100]
-    r_diag: [50, 50, 50, 50]
-  bounds:                         # the paper's xmax and umax (0.3 read as the yaw-rate bound)
-    s_max: [1.0, 1.0, 4.0, 3.14]
-    # Below the paper's 0.5: the SITL's attitude loop lags (about 0.1 s) where the model's
-    # acceleration is instant; the flight is judged against 0.5 in the truth log. Vertically
-    # 0.07: braking a 2 m/s^2 descent through the thrust's ~0.02 s lag overshoots by 0.04 m/s,
-    # and with 0.45 one flight of 218 crossed 0.5 by 0.005 (campaign, seed 1).
-    v_max: [0.45, 0.45, 0.43]
+    q_diag: [200, 200, 200, 2, 10, 10, 10]
+    r_diag: [1, 1, 1, 1]
+  bounds:                       # xmax = (2, 2, 5, 3.14, 0.5, 0.5, 0.5), umax = (0.06, 2, 2, 2)
+    s_max: [2.0, 2.0, 5.0, 3.14]
+    v_max: [0.5, 0.5, 0.5]
     h_max: [2.0, 2.0, 2.0]
-    yaw_rate_max: 0.3
+    yaw_rate_max: 0.06
   terminal:
-    mode: penalty                 # Omega(eps) as an exact penalty (hard: infeasible from s(0))
-    penalty_weight: 1000.0
-  dual_mode: true
+    mode: "off"                 # the experiment had no terminal constraint ...
+  dual_mode: false              # ... and no dual mode
   solver:
-    method: sqpmethod             # exact-Hessian SQP, compiled; `ipopt` = the reference
-    qpsol: qpoases                # qrqp is faster without visibility but fails with it
-    shift_tail: local_law         # the warm start ends with K (x_N - xr), not the last input
-    jit: true
-    max_iter: 15                  # bounded SQP iterations: a late solve is worse than a rougher one
-  visibility:                     # keep the target in the *real* image (camera:, target: above)
-    enabled: true
-    margin_px: 60                 # full-resolution px (15 of the stream) beyond each disc's edge
-    soft: true                    # a slack per step, exact L1 penalty: never infeasible
-    slack_weight: 5000            # cost per px, ~90x the hard rows' largest multiplier
-    level_margin_px: 150          # level-room rows: in view at level attitude, 150 px to spare
-    level_slack_weight: 500       # (about 4 deg of tilt at f = 2000 px); a preference, own slack
+    method: sqpmethod
+    qpsol: qpoases
+    shift_tail: local_law       # the warm start ends with K (x_N - xr), not the last input
+    jit: true                   # needs gcc on the companion computer; else interpreted
+  visibility:
+    enabled: true               # keep the target in the real image (camera:, target: above)
+    margin_px: 60               # full-resolution px (15 of the stream), as the SITL profile
+    level_margin_px: 150
   design:
     kappa_fraction: 0.1
     lipschitz_samples: 20000
     lipschitz_margin: 1.05
   output:
-    mode: velocity
-    hover_thrust: 0.485           # attitude mode: PX4 SIH holds height at 0.485
+    mode: velocity              # SET_POSITION_TARGET_LOCAL_NED: velocity + acceleration
+    hover_thrust: 0.485         # attitude mode: PX4 SIH holds its height at 0.485
+
 
 link:                             # PX4's API link: it sends to 127.0.0.1:14540
   url: udpin://0.0.0.0:14540
