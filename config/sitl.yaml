@@ -20,6 +20,28 @@ sitl:
     physics_rate_hz: 250
   disturbance:
     type: none
+  estimator:                   # what the autopilot flies on and reports: the truth with an EKF's
+    enabled: true              # errors (false: truth plus sensor_noise's white noise only)
+    preset: auto               # px4_sih (PX4 SIH's EKF2 as measured), ardupilot (ArduCopter SITL,
+                               # much smaller), custom (none), auto (that of `sitl --autopilot`)
+    seed: 3
+    # Any key below overrides the preset's value (sitl/config.py EstimatorErrors; estimate minus
+    # truth, NED). Gauss-Markov errors: *_sigma = stationary std, *_tau_s = correlation time.
+    # px4_sih values:
+    # position_sigma_m: 0.15             # GPS-like horizontal wander, per axis (m)
+    # position_tau_s: 30.0
+    # velocity_bias_sigma_m_s: 0.15      # horizontal velocity bias, per axis (m/s): the truth
+    # velocity_bias_vertical_sigma_m_s: 0.05   # drifts at it while the estimate holds still
+    # velocity_bias_tau_s: 20.0
+    # velocity_transient_gain: 0.25      # e' = -e/tau + gain a_true: a 2 m/s^2 push for 1 s
+    # velocity_transient_tau_s: 1.0      # leaves 0.3 m/s (positive: the estimate leads)
+    # heading_gain: 0.05                 # rad of heading error per rad yawed, random sign
+    # heading_tau_s: 30.0                # per manoeuvre, decays with this (mag fusion)
+    # heading_manoeuvre_rate_rad_s: 0.1  # |yaw rate| that starts a manoeuvre
+    # tilt_sigma_rad: 0.01               # roll and pitch, each (rad)
+    # tilt_tau_s: 10.0
+    # baro_offset_m: 0.8                 # altitude estimate above the truth at boot (m),
+    # baro_tau_s: 35.0                   # settling exponentially
   camera:
     <<: *camera
     frame_rate_hz: 10

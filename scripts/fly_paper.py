@@ -27,10 +27,20 @@ def main() -> int:
     ap.add_argument("--speed", type=float, default=2.0, help="SITL speed (x real time)")
     ap.add_argument("--timeout", type=float, default=120.0, help="wall seconds before giving up")
     ap.add_argument("--echo", action="store_true", help="show the SITL's and companion's logs")
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="passed to the SITL: a key of the profile's sitl section (estimator.enabled=false)",
+    )
     args = ap.parse_args()
     t0 = time.monotonic()
     print(f"flying the paper scenario (SITL at {args.speed:g}x real time), logs in {args.out}")
-    res = fly(args.out, speed=args.speed, timeout_s=args.timeout, echo=args.echo)
+    sitl_args = tuple(a for kv in args.set for a in ("--set", kv))
+    res = fly(
+        args.out, speed=args.speed, timeout_s=args.timeout, echo=args.echo, sitl_args=sitl_args
+    )
     wall = time.monotonic() - t0
     v, c = res.verdict, res.companion or {}
     if v is None:

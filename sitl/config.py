@@ -6,7 +6,7 @@ The companion never reads this section; it is the world, not the companion's bel
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Literal
 
@@ -93,6 +93,125 @@ class SensorNoiseConfig:
     velocity_m_s: float = field(default=0.0, metadata=non_negative())
     position_m: float = field(default=0.0, metadata=non_negative())
     seed: int = 1
+
+
+@dataclass(frozen=True)
+class EstimatorErrors:
+    """Magnitudes and time constants of the estimator's slowly varying errors.
+
+    Every error is estimate minus truth. Frames: NED (m, m/s), heading and tilt in rad.
+    A Gauss-Markov error has stationary standard deviation ``*_sigma`` and time constant
+    ``*_tau_s`` and starts drawn from that distribution: first order (a random walk at short
+    time scales) for the GPS-like position, second order (smooth) for the velocity bias and the
+    tilt (sitl.vehicle.estimator.GaussMarkov).
+    """
+
+    # GPS-like horizontal position wander, per axis (north, east).
+    position_sigma_m: float = 0.0
+    position_tau_s: float = 20.0
+    # Velocity bias (what the vehicle drifts at when the estimate holds still), per axis.
+    velocity_bias_sigma_m_s: float = 0.0  # north and east
+    velocity_bias_vertical_sigma_m_s: float = 0.0  # down
+    velocity_bias_tau_s: float = 20.0
+    # Transient after accelerations: e' = -e / tau + gain * a_true (dimensionless gain, m/s
+    # of error per m/s of velocity change), so a sustained a (m/s^2) settles at gain tau a.
+    # Positive: the estimate runs ahead of the truth while it accelerates; negative: it lags.
+    velocity_transient_gain: float = 0.0
+    velocity_transient_tau_s: float = 1.0
+    # Heading error (rad) grows by gain per rad yawed, with a random sign per manoeuvre (a
+    # manoeuvre begins when |yaw rate| rises above the threshold), and decays with tau
+    # (magnetometer fusion).
+    heading_gain: float = 0.0
+    heading_tau_s: float = 30.0
+    heading_manoeuvre_rate_rad_s: float = 0.1
+    # Roll and pitch (about the heading frame's forward and right axes), each.
+    tilt_sigma_rad: float = 0.0
+    tilt_tau_s: float = 10.0
+    # Baro altitude offset: the estimate this high above the truth (m) at boot (t = 0, when the
+    # airborne scenarios start flying too), settling exponentially with tau.
+    baro_offset_m: float = 0.0
+    baro_tau_s: float = 30.0
+
+
+# As measured against the truth on this machine: PX4 SIH (quadrotor, EKF2) after yaw
+# manoeuvres 0.04-0.15 rad of heading, up to 0.03 rad of tilt, up to 0.4 m/s of velocity in
+# transients and 0.1-0.3 m/s standing, about 1 m of drift in 5 s holding zero velocity in
+# OFFBOARD, 0.5-0.8 m of altitude for the first 15 s; ArduCopter SITL within 0.02 rad of yaw,
+# 0.06 m/s, 0.06 m of altitude and 0.05 m of position.
+ESTIMATOR_PRESETS: dict[str, EstimatorErrors] = {
+    "px4_sih": EstimatorErrors(
+        position_sigma_m=0.15,  # no figure measured: "roughly tracks the truth"
+        position_tau_s=30.0,
+        velocity_bias_sigma_m_s=0.15,
+        velocity_bias_vertical_sigma_m_s=0.05,
+        velocity_bias_tau_s=20.0,
+        velocity_transient_gain=0.25,
+        velocity_transient_tau_s=1.0,
+        heading_gain=0.05,
+        heading_tau_s=30.0,
+        tilt_sigma_rad=0.01,
+        tilt_tau_s=10.0,
+        baro_offset_m=0.8,
+        baro_tau_s=35.0,  # 0.5 m high still after 15 s
+    ),
+    "ardupilot": EstimatorErrors(
+        position_sigma_m=0.02,
+        position_tau_s=20.0,
+        velocity_bias_sigma_m_s=0.02,
+        velocity_bias_vertical_sigma_m_s=0.01,
+        velocity_bias_tau_s=20.0,
+        velocity_transient_gain=0.03,
+        velocity_transient_tau_s=1.0,
+        heading_gain=0.006,
+        heading_tau_s=30.0,
+        tilt_sigma_rad=0.003,
+        tilt_tau_s=10.0,
+        baro_offset_m=0.06,
+        baro_tau_s=10.0,
+    ),
+    "custom": EstimatorErrors(),
+}
+# ``preset: auto``: the preset of the autopilot personality flown (``sitl --autopilot``).
+AUTOPILOT_PRESET = {"px4": "px4_sih", "ardupilot": "ardupilot"}
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """The autopilot's state estimator between the truth and what it flies on and reports.
+
+    ``enabled: false`` is truth plus ``sensor_noise``'s white noise only. Otherwise the errors
+    of ``preset`` (:data:`ESTIMATOR_PRESETS`; ``auto`` follows ``sitl --autopilot``; ``custom``
+    starts from none) with every key given here overriding it; see :class:`EstimatorErrors`
+    for what each one means and its units. The white noise of ``sensor_noise`` comes on top.
+    """
+
+    enabled: bool = True
+    preset: Literal["auto", "px4_sih", "ardupilot", "custom"] = "auto"
+    seed: int = 3
+    position_sigma_m: float | None = field(default=None, metadata=non_negative())
+    position_tau_s: float | None = field(default=None, metadata=positive())
+    velocity_bias_sigma_m_s: float | None = field(default=None, metadata=non_negative())
+    velocity_bias_vertical_sigma_m_s: float | None = field(default=None, metadata=non_negative())
+    velocity_bias_tau_s: float | None = field(default=None, metadata=positive())
+    velocity_transient_gain: float | None = None
+    velocity_transient_tau_s: float | None = field(default=None, metadata=positive())
+    heading_gain: float | None = field(default=None, metadata=non_negative())
+    heading_tau_s: float | None = field(default=None, metadata=positive())
+    heading_manoeuvre_rate_rad_s: float | None = field(default=None, metadata=positive())
+    tilt_sigma_rad: float | None = field(default=None, metadata=non_negative())
+    tilt_tau_s: float | None = field(default=None, metadata=positive())
+    baro_offset_m: float | None = None
+    baro_tau_s: float | None = field(default=None, metadata=positive())
+
+    def errors(self, autopilot: str = "px4") -> EstimatorErrors:
+        """The preset's errors (``auto``: that of ``autopilot``) with this section's keys."""
+        name = AUTOPILOT_PRESET[autopilot] if self.preset == "auto" else self.preset
+        overrides = {
+            f.name: getattr(self, f.name)
+            for f in fields(EstimatorErrors)
+            if getattr(self, f.name) is not None
+        }
+        return replace(ESTIMATOR_PRESETS[name], **overrides)
 
 
 @dataclass(frozen=True)
@@ -221,6 +340,7 @@ class SitlConfig:
     autopilot: AutopilotConfig = field(default_factory=AutopilotConfig)
     disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
     sensor_noise: SensorNoiseConfig = field(default_factory=SensorNoiseConfig)
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     target: TargetConfig = field(default_factory=TargetConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
     mavlink: MavlinkConfig = field(default_factory=MavlinkConfig)

@@ -1,7 +1,8 @@
 """The SITL main loop: one tick per physics step, in simulation time, paced to ``speed``.
 
 A tick reads top to bottom: disturbance, autopilot (on the last estimate), vehicle step,
-sensors, MAVLink streams, camera, truth log, network input. Simulation time is the only clock
+estimator (sensors plus the estimator's errors), MAVLink streams (from the estimate), camera
+(from the truth), truth log, network input. Simulation time is the only clock
 anything outside sees; the wall clock only paces the loop (``speed`` times real time, or as
 fast as possible with ``speed = inf``).
 """
@@ -18,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from sitl.autopilot.personality import personality
-from sitl.autopilot.quat import euler_of
+from sitl.autopilot.quat import euler_of, yaw_of
 from sitl.camera.info import camera_facts
 from sitl.camera.pinhole import intrinsics, project_points
 from sitl.camera.render import CameraRenderer
@@ -29,6 +30,7 @@ from sitl.mavlink.params import ParamServer
 from sitl.mavlink.telemetry import HomePosition
 from sitl.truthlog import TruthLog
 from sitl.vehicle.disturbance import make_disturbance
+from sitl.vehicle.estimator import Estimator
 from sitl.vehicle.quadrotor import Quadrotor
 from sitl.vehicle.sensors import Sensors
 
@@ -71,14 +73,26 @@ class Simulation:
         self.vehicle = Quadrotor(
             cfg.vehicle, scenario.position_m, scenario.yaw_rad, scenario.airborne
         )
-        self.sensors = Sensors(cfg.sensor_noise)
+        est_cfg = cfg.estimator
+        self.estimator = Estimator(
+            Sensors(cfg.sensor_noise),
+            est_cfg.errors(opts.autopilot) if est_cfg.enabled else None,
+            est_cfg.seed,
+            self.dt,
+        )
         self.disturbance = make_disturbance(scenario.disturbance or cfg.disturbance)
         who = personality(opts.autopilot)
         self.params = ParamServer(who.params, who.validate, cfg.params, who.bytewise)
         self.autopilot = who.autopilot(cfg.autopilot, cfg.vehicle, self.params.values, self._emit)
-        if scenario.airborne:
+        self.estimate = self.estimator.update(0.0, self.vehicle)
+        if scenario.airborne and self.estimator.enabled:
+            # It has been flying on its estimate: it holds where it believes it is, and puts
+            # the ground below where its altitude estimate puts it.
+            e = self.estimate
+            ground_z = e.position_ned[2] - self.vehicle.position_ned[2]
+            self.autopilot.start_airborne(0.0, e.position_ned, yaw_of(e.q), ground_z)
+        elif scenario.airborne:
             self.autopilot.start_airborne(0.0, scenario.position_m, scenario.yaw_rad)
-        self.estimate = self.sensors.measure(self.vehicle)
         self.home = HomePosition(
             cfg.mavlink.home_lat_deg, cfg.mavlink.home_lon_deg, cfg.mavlink.home_alt_m
         )
@@ -143,7 +157,7 @@ class Simulation:
         self.wind = self.disturbance.accel_ned(self.t)
         self.vehicle.step(self.dt, self.motor_cmd, self.wind)
         self.t = t
-        self.estimate = self.sensors.measure(self.vehicle)
+        self.estimate = self.estimator.update(t, self.vehicle)
         assert self.endpoint is not None
         self.endpoint.publish(t)
         if self.renderer is not None and t + 1e-9 >= self._next_frame:
@@ -191,6 +205,8 @@ class Simulation:
         if not math.isfinite(min_edge):
             min_edge = -1e9  # a point behind the camera
         ap = self.autopilot
+        e = self.estimate
+        att, att_est = euler_of(v.quaternion), euler_of(e.q)
         self.truth.write(
             t,
             (
@@ -198,7 +214,7 @@ class Simulation:
                 *v.position_ned,
                 *v.velocity_ned,
                 *v.quaternion,
-                *euler_of(v.quaternion),
+                *att,
                 *v.rates_frd,
                 *self.wind,
                 int(ap.armed),
@@ -208,6 +224,9 @@ class Simulation:
                 int(min_edge >= 0),
                 min_edge,
                 self.frame_number,
+                *(a - b for a, b in zip(e.position_ned, v.position_ned, strict=True)),
+                *(a - b for a, b in zip(e.velocity_ned, v.velocity_ned, strict=True)),
+                *(math.remainder(a - b, math.tau) for a, b in zip(att_est, att, strict=True)),
             ),
         )
 

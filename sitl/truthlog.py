@@ -5,7 +5,9 @@ One row per ``1/rate`` s of simulation time. Columns (NED, FRD body, SI units):
 (rad, ZYX), ``p q r`` (rad/s, FRD), ``wx wy wz`` (disturbance, m/s^2 NED), ``armed``,
 ``custom_mode``, ``landed_state``, ``target_hidden``, ``points_in_image`` (1 if every target
 point projects inside the image), ``min_edge_px`` (smallest distance of a projected point to the
-image border, negative when outside), ``frame_number`` (last rendered frame, -1 without camera).
+image border, negative when outside), ``frame_number`` (last rendered frame, -1 without camera),
+then the error of the autopilot's estimate (estimate minus truth): ``est_dx est_dy est_dz`` (m),
+``est_dvx est_dvy est_dvz`` (m/s), ``est_droll est_dpitch est_dyaw`` (rad, ZYX, wrapped).
 """
 
 from __future__ import annotations
@@ -43,6 +45,16 @@ COLUMNS = (
     "points_in_image",
     "min_edge_px",
     "frame_number",
+    # appended last, so readers by position of the older columns keep working
+    "est_dx",
+    "est_dy",
+    "est_dz",
+    "est_dvx",
+    "est_dvy",
+    "est_dvz",
+    "est_droll",
+    "est_dpitch",
+    "est_dyaw",
 )
 
 

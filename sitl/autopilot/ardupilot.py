@@ -158,6 +158,7 @@ class ArduCopterAutopilot(Autopilot):
     """The engine behind ArduCopter's modes (see the module docstring)."""
 
     mav_autopilot = MAV_AUTOPILOT_ARDUPILOTMEGA
+    fixed_rate_messages: frozenset[int] = frozenset()  # ArduCopter sets HEARTBEAT's rate too
 
     def __init__(
         self,
@@ -181,9 +182,11 @@ class ArduCopterAutopilot(Autopilot):
     def base_mode_flags(self) -> int:
         return base_mode_flags(self.copter_mode, self.armed)
 
-    def start_airborne(self, t: float, position_ned: Vec3, yaw_rad: float) -> None:
+    def start_airborne(
+        self, t: float, position_ned: Vec3, yaw_rad: float, ground_z_ned: float = 0.0
+    ) -> None:
         """Flying, holding ``position_ned`` (NED m) at ``yaw_rad``, in LOITER."""
-        super().start_airborne(t, position_ned, yaw_rad)
+        super().start_airborne(t, position_ned, yaw_rad, ground_z_ned)
         self.copter_mode = CopterMode.LOITER
 
     # ------------------------------------------------------------------ the loop

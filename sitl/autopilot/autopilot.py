@@ -63,6 +63,9 @@ class Autopilot:
     """PX4-like autopilot of the SITL (see the module docstring for frames and units)."""
 
     mav_autopilot = 12  # HEARTBEAT.autopilot: MAV_AUTOPILOT_PX4
+    # Message ids whose rate SET_MESSAGE_INTERVAL cannot change: PX4 answers MAV_RESULT_FAILED
+    # for HEARTBEAT (0), which stays at 1 Hz.
+    fixed_rate_messages: frozenset[int] = frozenset({0})
 
     def __init__(
         self,
@@ -181,14 +184,16 @@ class Autopilot:
         return float(DEFAULT_PARAMS[name][0]) if v is None else float(v)
 
     # ------------------------------------------------------------------ set-up
-    def start_airborne(self, t: float, position_ned: Vec3, yaw_rad: float) -> None:
+    def start_airborne(
+        self, t: float, position_ned: Vec3, yaw_rad: float, ground_z_ned: float = 0.0
+    ) -> None:
         """Start armed and flying, holding ``position_ned`` (NED m) at ``yaw_rad`` in
-        AUTO_LOITER; home is the ground (z = 0) below."""
+        AUTO_LOITER; home is the ground below, at ``ground_z_ned`` (NED m) in the estimate."""
         self.armed = True
         self._land.reset(in_air=True)
         self._flown_since_arm = True
         self._t_arm = t
-        self.home_ned = (float(position_ned[0]), float(position_ned[1]), 0.0)
+        self.home_ned = (float(position_ned[0]), float(position_ned[1]), float(ground_z_ned))
         self._mode = Px4Mode.AUTO_LOITER
         self._hold_pos = tuple(float(c) for c in position_ned)  # type: ignore[assignment]
         self._hold_yaw = float(yaw_rad)

@@ -8,7 +8,11 @@ not pushing up, for LAND_DETECT_TIME_S; in the air means clearly above home or c
 from __future__ import annotations
 
 LAND_DETECT_ALT_M = 0.15
-LAND_DETECT_SPEED = 0.25  # m/s
+LAND_DETECT_SPEED = 0.25  # m/s, vertical
+# Horizontal: as loose as PX4's LNDMC_XY_VEL_MAX default, since an estimate standing on the
+# ground can read 0.1-0.3 m/s (sitl.vehicle.estimator), which a 0.25 m/s bound would take
+# for flight and never land.
+LAND_DETECT_XY_SPEED = 1.5  # m/s
 LAND_DETECT_TIME_S = 0.3
 LAND_THRUST_FRACTION = 0.8  # of hover throttle
 TAKEOFF_ALT_M = 0.3
@@ -46,7 +50,7 @@ class LandDetector:
                 self.in_air = True
                 return TOOK_OFF
             return None
-        slow = vx * vx + vy * vy + vz * vz < LAND_DETECT_SPEED * LAND_DETECT_SPEED
+        slow = abs(vz) < LAND_DETECT_SPEED and vx * vx + vy * vy < LAND_DETECT_XY_SPEED**2
         low_thrust = thrust_sp < LAND_THRUST_FRACTION * hover_throttle or not armed
         if altitude_m < LAND_DETECT_ALT_M and slow and low_thrust:
             if self._since is None:

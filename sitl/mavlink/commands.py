@@ -77,6 +77,8 @@ class AutopilotCommands:
             self._streams.send_once(link, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
             return ACCEPTED
         if c == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+            if msg_id in getattr(ap, "fixed_rate_messages", ()):
+                return FAILED  # PX4 keeps HEARTBEAT at 1 Hz (the personality says which)
             return ACCEPTED if self._streams.set_interval(link, msg_id, p[1]) else DENIED
         if c == mavlink.MAV_CMD_GET_MESSAGE_INTERVAL:
             return ACCEPTED if self._streams.report_interval(link, msg_id) else DENIED

@@ -2,7 +2,8 @@
 
 Every time field is simulation time since boot (``time_boot_ms``, ``time_usec``), so a client
 never sees the speed-up. Attitude, rates, position and velocity are the autopilot's estimate
-(truth plus the profile's sensor noise); only SIM_STATE carries the truth.
+(sitl.vehicle.estimator: the truth with an estimator's errors and the sensors' noise), every
+message built from the same one so they agree; only SIM_STATE carries the truth.
 """
 
 from __future__ import annotations

@@ -1,7 +1,18 @@
-"""The simulated vehicle: rigid-body quadrotor, rotors, disturbances and sensor noise."""
+"""The simulated vehicle: rigid-body quadrotor, rotors, disturbances, sensor noise and the
+autopilot's estimator."""
 
 from sitl.vehicle.disturbance import Disturbance, make_disturbance
+from sitl.vehicle.estimator import Estimator, GaussMarkov
 from sitl.vehicle.quadrotor import G, Quadrotor
 from sitl.vehicle.sensors import Estimate, Sensors
 
-__all__ = ["Disturbance", "Estimate", "G", "Quadrotor", "Sensors", "make_disturbance"]
+__all__ = [
+    "Disturbance",
+    "Estimate",
+    "Estimator",
+    "G",
+    "GaussMarkov",
+    "Quadrotor",
+    "Sensors",
+    "make_disturbance",
+]

@@ -103,6 +103,23 @@ def test_heartbeat_is_arducopter_in_stabilize(copter):
     assert value.param_type == mavlink.MAV_PARAM_TYPE_INT32
 
 
+def test_heartbeat_interval_is_accepted_unlike_px4(copter):
+    hb = mavlink.MAVLINK_MSG_ID_HEARTBEAT
+    assert copter.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, hb, 1e6 / 5) == ACCEPTED
+    try:
+        t0 = copter.recv("ATTITUDE").time_boot_ms
+        beats, t = 0, t0
+        while t - t0 < 2000:
+            msg = copter.recv(["ATTITUDE", "HEARTBEAT"])
+            if msg.get_type() == "ATTITUDE":
+                t = msg.time_boot_ms
+            elif msg.get_srcComponent() == 1:
+                beats += 1
+        assert beats >= 8  # 5 Hz of sim time for 2 s (1 Hz: 2)
+    finally:
+        copter.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, hb, 0)
+
+
 def test_takeoff_needs_guided_then_climbs_above_home_and_stays_guided(copter):
     assert copter.arm() == ACCEPTED
     assert copter.takeoff(3.0) == mavlink.MAV_RESULT_FAILED  # STABILIZE

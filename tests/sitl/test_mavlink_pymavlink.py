@@ -102,6 +102,18 @@ def test_set_message_interval_changes_a_rate(hover):
         client.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, lpn, 0)  # back to the default
 
 
+def test_heartbeat_interval_is_refused_failed_and_stays_1_hz(hover):
+    # PX4 answers SET_MESSAGE_INTERVAL for HEARTBEAT with MAV_RESULT_FAILED and keeps 1 Hz.
+    _, client = hover
+    hb = mavlink.MAVLINK_MSG_ID_HEARTBEAT
+    assert client.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, hb, 1e6 / 5) == (
+        mavlink.MAV_RESULT_FAILED
+    )
+    assert _sim_rates(client, 4.0)["HEARTBEAT"] == pytest.approx(1.0, rel=0.3)
+    assert client.command(mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, hb) == ACCEPTED
+    assert client.recv("MESSAGE_INTERVAL").interval_us == 1_000_000
+
+
 def test_request_message_and_unsupported_command(hover):
     _, client = hover
     assert (
