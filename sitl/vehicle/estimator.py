@@ -72,6 +72,11 @@ class GaussMarkov:
         return self.value
 
 
+# The slow errors (Gauss-Markov, baro) are stepped every this many physics steps: their time
+# constants are seconds, and drawing them at 250 Hz cost more than the physics step itself.
+SLOW_EVERY = 5
+
+
 class Estimator:
     """The estimate the autopilot flies on, one :meth:`update` per physics step of ``dt`` s.
 
@@ -88,11 +93,13 @@ class Estimator:
         rng = random.Random(seed)
         self._rng = rng
         e = errors or EstimatorErrors()
-        self._pos = [GaussMarkov(e.position_sigma_m, e.position_tau_s, dt, rng) for _ in range(2)]
+        slow = SLOW_EVERY * dt
+        self._pos = [GaussMarkov(e.position_sigma_m, e.position_tau_s, slow, rng) for _ in range(2)]
         vs = (e.velocity_bias_sigma_m_s,) * 2 + (e.velocity_bias_vertical_sigma_m_s,)
-        self._vbias = [GaussMarkov(s, e.velocity_bias_tau_s, dt, rng, 2) for s in vs]
-        self._tilt = [GaussMarkov(e.tilt_sigma_rad, e.tilt_tau_s, dt, rng, 2) for _ in range(2)]
+        self._vbias = [GaussMarkov(s, e.velocity_bias_tau_s, slow, rng, 2) for s in vs]
+        self._tilt = [GaussMarkov(e.tilt_sigma_rad, e.tilt_tau_s, slow, rng, 2) for _ in range(2)]
         self._gm = [g for g in (*self._pos, *self._vbias, *self._tilt) if g.active]
+        self._ticks = 0
         self._tr_phi = math.exp(-dt / e.velocity_transient_tau_s)
         self._tr_gain = e.velocity_transient_gain
         self.transient = [0.0, 0.0, 0.0]
@@ -104,6 +111,7 @@ class Estimator:
         self._manoeuvre = False
         self._baro0 = e.baro_offset_m
         self._baro_tau = e.baro_tau_s
+        self._baro = self._baro0
         self._v_prev: tuple[float, float, float] | None = None
         self._yaw_prev: float | None = None
 
@@ -122,13 +130,19 @@ class Estimator:
         if self.errors is None:
             return meas
         rng = self._rng
-        for g in self._gm:
-            g.step(rng.gauss(0.0, 1.0))
+        if self._ticks % SLOW_EVERY == 0:
+            if self._ticks:
+                for g in self._gm:
+                    g.step(rng.gauss(0.0, 1.0))
+            self._baro = self._baro0 * math.exp(-t / self._baro_tau)
+        self._ticks += 1
         v = vehicle.velocity_ned
-        yaw = _yaw_of(vehicle.quaternion)
+        w, x, y, z = vehicle.quaternion
+        yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
         tr = self.transient
-        if self._v_prev is not None:
-            k, phi, vp = self._tr_gain, self._tr_phi, self._v_prev
+        vp = self._v_prev
+        if vp is not None:
+            k, phi = self._tr_gain, self._tr_phi
             tr[0] = phi * tr[0] + k * (v[0] - vp[0])
             tr[1] = phi * tr[1] + k * (v[1] - vp[1])
             tr[2] = phi * tr[2] + k * (v[2] - vp[2])
@@ -145,11 +159,8 @@ class Estimator:
         self._yaw_prev = yaw
 
         px, py, pz = meas.position_ned
-        position = (
-            px + self._pos[0].value,
-            py + self._pos[1].value,
-            pz - self.baro_offset(t),
-        )
+        dp = self._pos
+        position = (px + dp[0].value, py + dp[1].value, pz - self._baro)
         b = self._vbias
         mv = meas.velocity_ned
         velocity = (
@@ -162,11 +173,6 @@ class Estimator:
         er, ep = self._tilt[0].value, self._tilt[1].value
         q = _rotate_world(meas.q, c * er - s * ep, s * er + c * ep, self.heading)
         return Estimate(q, meas.rates_frd, position, velocity, meas.specific_force_frd)
-
-
-def _yaw_of(q: Quat) -> float:
-    w, x, y, z = q
-    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
 def _rotate_world(q: Quat, ex: float, ey: float, ez: float) -> Quat:
