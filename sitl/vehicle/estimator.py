@@ -72,8 +72,9 @@ class GaussMarkov:
         return self.value
 
 
-# The slow errors (Gauss-Markov, baro) are stepped every this many physics steps: their time
-# constants are seconds, and drawing them at 250 Hz cost more than the physics step itself.
+# The slow errors (Gauss-Markov, heading, baro, the attitude error they make) are updated
+# every this many physics steps: their time constants are seconds, and at 250 Hz they cost
+# half a physics step. The velocity transient follows every step's velocity change.
 SLOW_EVERY = 5
 
 
@@ -103,17 +104,21 @@ class Estimator:
         self._tr_phi = math.exp(-dt / e.velocity_transient_tau_s)
         self._tr_gain = e.velocity_transient_gain
         self.transient = [0.0, 0.0, 0.0]
-        self._hd_phi = math.exp(-dt / e.heading_tau_s)
+        self._hd_phi = math.exp(-slow / e.heading_tau_s)
         self._hd_gain = e.heading_gain
-        self._hd_on = e.heading_manoeuvre_rate_rad_s * dt  # |yaw step| that starts a manoeuvre
+        self._hd_on = e.heading_manoeuvre_rate_rad_s * slow  # |yaw change| starting a manoeuvre
         self.heading = 0.0
         self._sign = 1.0
         self._manoeuvre = False
         self._baro0 = e.baro_offset_m
         self._baro_tau = e.baro_tau_s
-        self._baro = self._baro0
         self._v_prev: tuple[float, float, float] | None = None
         self._yaw_prev: float | None = None
+        # what the slow update leaves for every step: position offset (NED m), velocity bias
+        # (NED m/s) and the attitude error as a quaternion applied on the NED side
+        self._dp = (0.0, 0.0, 0.0)
+        self._dv = (0.0, 0.0, 0.0)
+        self._qe = (1.0, 0.0, 0.0, 0.0)
 
     @property
     def enabled(self) -> bool:
@@ -129,16 +134,10 @@ class Estimator:
         meas = self.sensors.measure(vehicle)
         if self.errors is None:
             return meas
-        rng = self._rng
         if self._ticks % SLOW_EVERY == 0:
-            if self._ticks:
-                for g in self._gm:
-                    g.step(rng.gauss(0.0, 1.0))
-            self._baro = self._baro0 * math.exp(-t / self._baro_tau)
+            self._slow_update(t, vehicle.quaternion)
         self._ticks += 1
         v = vehicle.velocity_ned
-        w, x, y, z = vehicle.quaternion
-        yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
         tr = self.transient
         vp = self._v_prev
         if vp is not None:
@@ -147,6 +146,33 @@ class Estimator:
             tr[1] = phi * tr[1] + k * (v[1] - vp[1])
             tr[2] = phi * tr[2] + k * (v[2] - vp[2])
         self._v_prev = v
+        px, py, pz = meas.position_ned
+        dp, dv = self._dp, self._dv
+        mv = meas.velocity_ned
+        # exp(e/2) (x) q: the attitude rotated by the NED rotation vector of the errors
+        dw, dx, dy, dz = self._qe
+        w, x, y, z = meas.q
+        q = (
+            dw * w - dx * x - dy * y - dz * z,
+            dw * x + dx * w + dy * z - dz * y,
+            dw * y - dx * z + dy * w + dz * x,
+            dw * z + dx * y - dy * x + dz * w,
+        )
+        return Estimate(
+            q,
+            meas.rates_frd,
+            (px + dp[0], py + dp[1], pz + dp[2]),
+            (mv[0] + dv[0] + tr[0], mv[1] + dv[1] + tr[1], mv[2] + dv[2] + tr[2]),
+            meas.specific_force_frd,
+        )
+
+    def _slow_update(self, t: float, q_true: Quat) -> None:
+        rng = self._rng
+        if self._ticks:
+            for g in self._gm:
+                g.step(rng.gauss(0.0, 1.0))
+        w, x, y, z = q_true
+        yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
         if self._yaw_prev is not None:
             turned = abs(math.remainder(yaw - self._yaw_prev, math.tau))
             if turned > self._hd_on:
@@ -157,35 +183,19 @@ class Estimator:
                 self._manoeuvre = False
             self.heading = self._hd_phi * self.heading + self._sign * self._hd_gain * turned
         self._yaw_prev = yaw
-
-        px, py, pz = meas.position_ned
-        dp = self._pos
-        position = (px + dp[0].value, py + dp[1].value, pz - self._baro)
+        self._dp = (self._pos[0].value, self._pos[1].value, -self.baro_offset(t))
         b = self._vbias
-        mv = meas.velocity_ned
-        velocity = (
-            mv[0] + b[0].value + tr[0],
-            mv[1] + b[1].value + tr[1],
-            mv[2] + b[2].value + tr[2],
-        )
+        self._dv = (b[0].value, b[1].value, b[2].value)
         # Tilt errors about the heading frame's forward and right axes, in NED.
         c, s = math.cos(yaw), math.sin(yaw)
         er, ep = self._tilt[0].value, self._tilt[1].value
-        q = _rotate_world(meas.q, c * er - s * ep, s * er + c * ep, self.heading)
-        return Estimate(q, meas.rates_frd, position, velocity, meas.specific_force_frd)
+        self._qe = _rotation(c * er - s * ep, s * er + c * ep, self.heading)
 
 
-def _rotate_world(q: Quat, ex: float, ey: float, ez: float) -> Quat:
-    """exp(e/2) (x) q: the attitude rotated by the NED rotation vector e (rad)."""
+def _rotation(ex: float, ey: float, ez: float) -> Quat:
+    """exp(e/2): the unit quaternion of the rotation vector e (rad)."""
     a = math.sqrt(ex * ex + ey * ey + ez * ez)
     if a < 1e-12:
-        return q
+        return (1.0, 0.0, 0.0, 0.0)
     h = math.sin(0.5 * a) / a
-    dw, dx, dy, dz = math.cos(0.5 * a), ex * h, ey * h, ez * h
-    w, x, y, z = q
-    return (
-        dw * w - dx * x - dy * y - dz * z,
-        dw * x + dx * w + dy * z - dz * y,
-        dw * y - dx * z + dy * w + dz * x,
-        dw * z + dx * y - dy * x + dz * w,
-    )
+    return (math.cos(0.5 * a), ex * h, ey * h, ez * h)

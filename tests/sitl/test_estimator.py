@@ -336,15 +336,16 @@ def test_every_stream_reports_the_one_estimate_not_the_truth() -> None:
         baro_offset_m=0.8,
     )
     est = estimator(big, seed=2)
-    e = est.update(0.0, veh)
+    est.update(0.0, veh)
     est.heading = 0.1  # as if after a manoeuvre
-    e = est.update(0.004, veh)
+    for k in range(1, 6):  # to the next update of the slow errors
+        e = est.update(0.004 * k, veh)
     assert min(abs(a - b) for a, b in zip(e.position_ned, veh.position_ned, strict=True)) > 1e-3
     roll, pitch, yaw = euler_of(e.q)
     assert wrap(yaw - 0.4) == pytest.approx(0.1, abs=0.01)
     mav = mavlink.MAVLink(None)
     home = HomePosition(47.0, 8.0, 400.0)
-    w = World(0.004, veh, e, None, home)
+    w = World(0.02, veh, e, None, home)
 
     att = build_attitude(mav, w)
     assert (att.roll, att.pitch, att.yaw) == pytest.approx((roll, pitch, yaw), abs=1e-6)
