@@ -5,10 +5,10 @@ white-noise :class:`~sitl.vehicle.sensors.Sensors` measurement the slow errors s
 estimator shows (sitl.config.EstimatorErrors gives their magnitudes and time constants):
 
 - horizontal position: GPS-like wander (first-order Gauss-Markov per axis);
-- velocity: a wandering bias (Gauss-Markov) plus a transient driven by the true acceleration,
-  ``e' = -e / tau + gain * a``, that decays once the acceleration stops;
+- velocity: a smooth wandering bias (second-order Gauss-Markov) plus a transient driven by
+  the true acceleration, ``e' = -e / tau + gain * a``, that decays once it stops;
 - heading: grows with the angle yawed (random sign per manoeuvre), decays slowly;
-- roll and pitch: small Gauss-Markov errors about the heading frame's axes;
+- roll and pitch: small smooth Gauss-Markov errors about the heading frame's axes;
 - altitude: a baro offset that starts at a value at boot and settles exponentially.
 
 Like EKF2's, the estimate is not one kinematic whole: its velocity does not integrate to its
