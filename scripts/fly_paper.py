@@ -34,10 +34,13 @@ def main() -> int:
         metavar="KEY=VALUE",
         help="passed to the SITL: a key of the profile's sitl section (estimator.enabled=false)",
     )
+    ap.add_argument(
+        "--autopilot", choices=("px4", "ardupilot"), default="px4", help="the SITL's personality"
+    )
     args = ap.parse_args()
     t0 = time.monotonic()
     print(f"flying the paper scenario (SITL at {args.speed:g}x real time), logs in {args.out}")
-    sitl_args = tuple(a for kv in args.set for a in ("--set", kv))
+    sitl_args = ("--autopilot", args.autopilot, *(a for kv in args.set for a in ("--set", kv)))
     res = fly(
         args.out, speed=args.speed, timeout_s=args.timeout, echo=args.echo, sitl_args=sitl_args
     )

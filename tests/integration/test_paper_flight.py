@@ -5,6 +5,8 @@ agrees: final position within 0.10 m and yaw within 0.05 rad of the desired pose
 Omega(eps) allows about |s - s*| < 0.1, i.e. 0.1 m at z* = 1 m); every true feature inside
 its bound and every true velocity within 0.5 m/s throughout the servo; every command inside U; every
 target point inside the image throughout (attitude output; see below for velocity output).
+The autopilot flies on, and reports, an estimate with PX4 SIH's errors (``px4_sih``, whatever
+the profile's default), as a real PX4 would.
 """
 
 from __future__ import annotations
@@ -31,7 +33,12 @@ MARGIN_PX = {"attitude": 60, "velocity": 100}
 def test_paper_scenario_converges_inside_the_bounds(tmp_path: Path, mode: str):
     profile = derived_profile(
         tmp_path,
-        {"control.output.mode": mode, "control.visibility.margin_px": MARGIN_PX[mode]},
+        {
+            "control.output.mode": mode,
+            "control.visibility.margin_px": MARGIN_PX[mode],
+            "sitl.estimator.enabled": True,
+            "sitl.estimator.preset": "px4_sih",
+        },
     )
     res = fly(tmp_path, profile=profile, speed=2.0, timeout_s=120)
     assert not res.hung, res.notes
