@@ -183,6 +183,11 @@ def test_setpoints_become_mavsdk_offboard_calls_and_holds():
 
 
 # ---------------------------------------------------------------------------------- hover
+# These read the vehicle's pose back through the telemetry against the scenario's: the
+# autopilot reports the truth (plus white noise) here, not an estimate with an EKF's errors.
+TRUTH_TELEMETRY = ("--set", "estimator.enabled=false")
+
+
 @pytest.fixture(scope="module")
 def hover():
     """A SITL hovering at the paper's start pose without disturbance, for read-only tests."""
@@ -190,6 +195,7 @@ def hover():
         "--no-camera",
         "--set",
         "scenarios.paper.disturbance.type=none",
+        *TRUTH_TELEMETRY,
         scenario="paper",
         speed=SPEED,
     ) as sitl:
@@ -388,7 +394,7 @@ def test_takeoff_offboard_velocity_attitude_watchdog_and_stop():
                 feeder.cancel()
             await link.close()
 
-    with running_sitl("--no-camera", speed=SPEED) as sitl:
+    with running_sitl("--no-camera", *TRUTH_TELEMETRY, speed=SPEED) as sitl:
         gcs = GcsListener(sitl, streams)
         try:
             out = run(scenario(sitl, gcs))

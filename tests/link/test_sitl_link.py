@@ -56,6 +56,11 @@ def run(coro, timeout: float = 60.0):
     return asyncio.run(bounded())
 
 
+# These read the vehicle's pose back through the telemetry against the scenario's: the
+# autopilot reports the truth (plus white noise) here, not an estimate with an EKF's errors.
+TRUTH_TELEMETRY = ("--set", "estimator.enabled=false")
+
+
 @pytest.fixture(scope="module")
 def hover():
     """A SITL hovering at the paper's start pose without disturbance, for read-only tests."""
@@ -63,6 +68,7 @@ def hover():
         "--no-camera",
         "--set",
         "scenarios.paper.disturbance.type=none",
+        *TRUTH_TELEMETRY,
         scenario="paper",
         speed=SPEED,
     ) as sitl:
@@ -334,7 +340,7 @@ def test_takeoff_offboard_velocity_attitude_and_failsafe(tmp_path):
         finally:
             await link.close()
 
-    with running_sitl("--no-camera", speed=SPEED) as sitl:
+    with running_sitl("--no-camera", *TRUTH_TELEMETRY, speed=SPEED) as sitl:
         first, last, velocity, att_pitch, velocity_att, held_after_us, texts = run(scenario(sitl))
 
     assert velocity[0] == pytest.approx(1.0, abs=0.1)

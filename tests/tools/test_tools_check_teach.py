@@ -20,9 +20,14 @@ A_STAR = 3.2144e-6  # SPEC.md section 3: a at the desired pose, lambda = 2.8 mm
 pytestmark = pytest.mark.timeout(60)
 
 
+# check and teach read the features at the desired pose: the vehicle holds it on the truth
+# here, not on an estimate whose errors (baro, velocity bias) move it off by decimetres.
+TRUTH_TELEMETRY = ("--set", "estimator.enabled=false")
+
+
 @pytest.fixture(scope="module")
 def sitl():
-    with running_sitl(scenario="desired", speed=2.0) as s:
+    with running_sitl(*TRUTH_TELEMETRY, scenario="desired", speed=2.0) as s:
         yield s
 
 
@@ -118,7 +123,7 @@ def test_check_through_a_video_stream_as_on_hardware(tmp_path: Path, capsys) -> 
     profile = tmp_path / "video.yaml"
     profile.write_text(yaml.safe_dump(doc))
     mpegts = "camera.mpegts_url=udp://127.0.0.1:5700?pkt_size=1316"
-    with running_sitl("--set", mpegts, scenario="desired", speed=1.0) as s:
+    with running_sitl("--set", mpegts, *TRUTH_TELEMETRY, scenario="desired", speed=1.0) as s:
         argv = [
             "--profile",
             str(profile),
