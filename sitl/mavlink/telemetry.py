@@ -2,8 +2,9 @@
 
 Every time field is simulation time since boot (``time_boot_ms``, ``time_usec``), so a client
 never sees the speed-up. Attitude, rates, position and velocity are the autopilot's estimate
-(truth plus the profile's sensor noise); only SIM_STATE and HIL_STATE_QUATERNION (the display
-link's, as PX4 SIH sends it) carry the truth.
+(sitl.vehicle.estimator: the truth with an estimator's errors and the sensors' noise), every
+message built from the same one so they agree; only SIM_STATE and HIL_STATE_QUATERNION (the
+display link's, as PX4 SIH sends it) carry the truth.
 """
 
 from __future__ import annotations
