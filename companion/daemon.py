@@ -74,6 +74,7 @@ POLL_S = 0.002  # wall-clock poll of the autopilot clock between ticks
 EXIT_JOIN_S = 1.0  # wait at exit for a worker's running call (a solve or a detection: ms)
 JERK_SAMPLES = 16  # attitude samples searched for the jerk baseline (>= 20 ms at 100 Hz)
 UNDECODABLE = "undecodable"  # frames-rejected key of a frame that was not a JPEG
+ATTITUDE_WAIT_S = 0.05  # a frame waits this long (local s) for the attitude of its time
 SOLVE_BUDGET = 0.9  # of delta (wall time at the autopilot clock's rate): a solve's hard limit
 
 
@@ -371,6 +372,7 @@ class Companion:
             if self._last_frame_number is not None and frame.number > self._last_frame_number + 1:
                 st.frames_dropped += frame.number - self._last_frame_number - 1
             self._last_frame_number = frame.number
+            await self._attitude_at(frame.capture_time_us)
             try:
                 result = await loop.run_in_executor(self._vision_pool, self._features, frame)
             except FrameDecodeError as exc:
@@ -390,6 +392,17 @@ class Companion:
             else:
                 key = str(result.reason)
                 st.rejected[key] = st.rejected.get(key, 0) + 1
+
+    async def _attitude_at(self, t_us: int) -> None:
+        """Wait (up to ATTITUDE_WAIT_S, local) until the attitude telemetry reaches ``t_us``:
+        a camera that delivers a frame before the autopilot's attitude at its capture time
+        arrives (a follower camera on the simulator's truth, about 25 % of PX4 SIH's frames)
+        would otherwise have it rejected as newer than every attitude."""
+        end = time.monotonic() + ATTITUDE_WAIT_S
+        while (att := self.link.state.attitude) is None or att.time_us < t_us:
+            if time.monotonic() >= end:
+                return  # the pipeline decides: held briefly, or rejected as too new
+            await asyncio.sleep(0.002)
 
     def _aid_update(self, feat: FeatureResult) -> None:
         """The frame's moments against the autopilot's velocity (:class:`VelocityAid`)."""
@@ -444,22 +457,27 @@ class Companion:
                 await asyncio.sleep(0.05)  # telemetry is stale: tick on the wall clock
 
     def _converging(self) -> bool:
-        """The last solve's state is in the terminal set, its image moments within
-        ``servo.converged_tolerance`` of the reference (the pose is reached, not only x inside
-        Omega(eps)) and the disturbance estimate settled."""
+        """The pose is reached: the last solve's state has every image moment within
+        ``servo.converged_tolerance`` of the reference and every velocity within
+        ``servo.converged_velocity_m_s`` (not only x inside Omega(eps), which a profile
+        without the terminal set or the dual mode does not use), and the disturbance
+        estimate is settled."""
         res = self._last_result
-        if res is None or not res.in_terminal_set or res.x_pred is None or self.nmpc is None:
+        if res is None or res.x_pred is None or self.nmpc is None:
             return False
-        off = np.abs(res.x_pred[0, :4] - self.nmpc.x_ref[:4])
-        return bool(off.max() <= self.profile.servo.converged_tolerance) and (
-            self._disturbance.settled
+        sv = self.profile.servo
+        off = np.abs(res.x_pred[0] - self.nmpc.x_ref)
+        return bool(
+            off[:4].max() <= sv.converged_tolerance
+            and off[4:].max() <= sv.converged_velocity_m_s
+            and self._disturbance.settled
         )
 
     def _observation(self, now_us: int) -> Observation:
         st = self.link.state
         feat = self._feature
         age = None if feat is None else (now_us - feat.capture_time_us) / 1e6
-        in_set = self._converging()
+        at_pose = self._converging()
         return Observation(
             t_us=now_us,
             link_healthy=self.link.healthy(),
@@ -468,7 +486,7 @@ class Companion:
             mode=st.mode,
             engaged=self._engaged,
             feature_age_s=age,
-            in_terminal_set=in_set,
+            at_pose=at_pose,
             solver_failures=self._solver_failures,
             stop_requested=self._stop,
             height_m=None if st.position_ned is None else -st.position_ned[2],

@@ -59,9 +59,10 @@ class ServoConfig:
     ``disturbance``: the disturbance acceleration estimated from the settled velocity and the
     inputs sent (:mod:`companion.estimation.disturbance`); the servo sends the NMPC's input
     less it (offset-free), and the NMPC's input box is shifted by it.
-    ``converged_tolerance``: converged means inside the terminal set with every image moment
-    within this of the reference (s1..s3 in units of z*: 0.02 is 2 cm at z* = 1 m; s4 in rad)
-    and the disturbance estimate settled, for ``supervisor.converged_dwell_s``.
+    ``converged_tolerance``, ``converged_velocity_m_s``: converged means every image moment
+    within the first of the reference (s1..s3 in units of z*: 0.02 is 2 cm at z* = 1 m; s4 in
+    rad), every velocity within the second (m/s, V) and the disturbance estimate settled, for
+    ``supervisor.converged_dwell_s``.
     """
 
     predict_latency: bool = True
@@ -76,6 +77,7 @@ class ServoConfig:
     velocity_aid: VelocityAidConfig = field(default_factory=VelocityAidConfig)
     disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
     converged_tolerance: float = field(default=0.02, metadata=non_negative())
+    converged_velocity_m_s: float = field(default=0.05, metadata=non_negative())
 
 
 @dataclass(frozen=True)

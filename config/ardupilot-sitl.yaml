@@ -135,7 +135,7 @@ supervisor:                       # times are seconds of the autopilot's clock
                                   # it; at 3 m every s with |s1|, |s2| <= 1 is wholly in view
   resume_after_link_loss: true
   max_solver_failures: 3          # consecutive fallbacks before holding
-  converged_dwell_s: 1.0          # inside Omega(eps) this long = converged
+  converged_dwell_s: 1.0          # at the pose (servo.converged_*) this long = converged
   on_converged: hold              # hold (hand back), land, or continue servoing
   linger_s: 1.0
 

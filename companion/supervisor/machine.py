@@ -78,7 +78,8 @@ ARM_RETRY_S = 2.0  # autopilot s between arm requests the autopilot refused for 
 class Observation:
     """One tick's view: autopilot time ``t_us``; ``feature_age_s`` since the last valid
     feature vector (None if never); ``solver_failures`` consecutive failed solves;
-    ``height_m`` above the local origin (m, None if unknown)."""
+    ``height_m`` above the local origin (m, None if unknown); ``at_pose``: the desired pose is
+    reached (the servo's convergence test), which ``converged_dwell_s`` of makes converged."""
 
     t_us: int
     link_healthy: bool
@@ -86,7 +87,7 @@ class Observation:
     in_air: bool
     mode: FlightMode
     feature_age_s: float | None
-    in_terminal_set: bool
+    at_pose: bool
     solver_failures: int
     stop_requested: bool = False
     engaged: bool = True  # the GCS's start/stop command (MAV_CMD_USER_1 to the companion)
@@ -403,7 +404,7 @@ class Supervisor:
             self._go(
                 t, State.SERVOING, "target reacquired" if s == State.TARGET_LOST else "solver ok"
             )
-        if obs.in_terminal_set:
+        if obs.at_pose:
             if self._converged_since_us is None:
                 self._converged_since_us = t
             if (t - self._converged_since_us) / 1e6 >= cfg.converged_dwell_s:

@@ -21,7 +21,7 @@ class Driver:
         self.t = 0
         self.obs = Observation(
             t_us=0, link_healthy=True, armed=False, in_air=False, mode=FlightMode.HOLD,
-            feature_age_s=None, in_terminal_set=False, solver_failures=0, engaged=cfg.auto,
+            feature_age_s=None, at_pose=False, solver_failures=0, engaged=cfg.auto,
         )  # fmt: skip
         self.actions: list[Action] = []
 
@@ -118,7 +118,7 @@ def test_target_lost_too_long_aborts(abort: str, expected: Action):
 def test_vehicle_found_out_of_offboard_at_the_hand_back_stays_with_the_pilot():
     d = Driver(SupervisorConfig(auto=True, converged_dwell_s=0.3, on_converged="hold"))
     fly_to_servo(d)
-    actions = [d.tick(feature_age_s=0.05, in_terminal_set=True) for _ in range(6)]
+    actions = [d.tick(feature_age_s=0.05, at_pose=True) for _ in range(6)]
     assert Action.HAND_BACK in actions and d.sup.state == State.FINISHING
     # The last HEARTBEAT still said OFFBOARD; the one the hand-back waited for did not.
     d.sup.left_offboard(d.t, FlightMode.POSITION)
@@ -174,9 +174,9 @@ def test_solver_failures_hold_until_the_solver_recovers():
 def test_converged_after_the_dwell_hands_back():
     d = Driver(SupervisorConfig(auto=True, converged_dwell_s=1.0, on_converged="hold"))
     fly_to_servo(d)
-    d.tick(5, in_terminal_set=True)
-    d.tick(in_terminal_set=False)  # leaving the set restarts the dwell
-    actions = [d.tick(in_terminal_set=True) for _ in range(12)]
+    d.tick(5, at_pose=True)
+    d.tick(at_pose=False)  # leaving the set restarts the dwell
+    actions = [d.tick(at_pose=True) for _ in range(12)]
     assert Action.HAND_BACK in actions
     assert actions.index(Action.HAND_BACK) == 10  # 1.0 s after re-entering
     assert d.sup.state == State.FINISHING
@@ -185,7 +185,7 @@ def test_converged_after_the_dwell_hands_back():
 def test_converged_continue_keeps_servoing():
     d = Driver(SupervisorConfig(auto=True, converged_dwell_s=0.5, on_converged="continue"))
     fly_to_servo(d)
-    actions = [d.tick(in_terminal_set=True) for _ in range(20)]
+    actions = [d.tick(at_pose=True) for _ in range(20)]
     assert set(actions) == {Action.SERVO}
     assert d.sup.state == State.CONVERGED
 
