@@ -75,9 +75,14 @@ class TruthLog:
         return t + 1e-9 >= self._next
 
     def write(self, t: float, row: tuple[Any, ...]) -> None:
+        """One row of COLUMNS' values in order; trailing columns a writer has no value for
+        (the follower camera knows no estimate error of the other simulator) are NaN."""
+        if len(row) > len(COLUMNS):
+            raise ValueError(f"{len(row)} values for {len(COLUMNS)} truth-log columns")
         self._next = max(self._next + self._period, t)
         self._writer.writerow(
             [f"{v:.6g}" if isinstance(v, float) and math.isfinite(v) else v for v in row]
+            + ["nan"] * (len(COLUMNS) - len(row))
         )
         if t >= self._next_flush:
             self._file.flush()

@@ -42,7 +42,11 @@ from sitl.vehicle import Quadrotor, Sensors
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
 SPEED = 2.0
-NOISE = ("--set", "sensor_noise.attitude_rad=0.002", "--set", "sensor_noise.velocity_m_s=0.01")
+# White noise only: the estimator's drift (a PX4-like velocity bias moves the truth while the
+# estimate holds) would carry the vehicle to the tool's 4 m limit before its 34 steps end, and
+# what is measured here is the lag, against the SITL's own model.
+NOISE = ("--set", "sensor_noise.attitude_rad=0.002", "--set", "sensor_noise.velocity_m_s=0.01",
+         "--set", "estimator.enabled=false")  # fmt: skip
 TILT_DEG = 3.0
 OFFBOARD = Px4Mode.OFFBOARD.custom_mode
 LOITER = Px4Mode.AUTO_LOITER.custom_mode

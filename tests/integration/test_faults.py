@@ -98,14 +98,14 @@ def test_gcs_taking_the_vehicle_out_of_offboard_ends_the_servo(tmp_path: Path):
     after = seq[seq.index("pilot_took_over") + 1 :]
     assert after == ["done"], seq  # never took it back
     assert res.companion_exit == 0
-    # Seen at once: the HEARTBEAT (the only carrier of the mode) comes at 5 Hz, as the profile
-    # asks. At PX4's default 1 Hz a converging flight handed back with its own mode command
-    # 0.9 s after the GCS had taken over (campaign seed 1, flight 102).
+    # Seen with the next HEARTBEAT (the only carrier of the mode): PX4 refuses a faster
+    # interval than its 1 Hz, so within a second and a tick. Outside OFFBOARD PX4 ignores the
+    # setpoints still sent meanwhile, and the companion never sends a mode command then.
     with (res.out_dir / "truth.csv").open() as fh:
         rows = list(csv.DictReader(fh))
     t_mode = next(float(r["t"]) for r in rows if int(r["custom_mode"]) == POSCTL)
     seen = transition_time(res.companion, "pilot_took_over")
-    assert seen is not None and 0 <= seen - t_mode <= 0.35, (t_mode, seen)
+    assert seen is not None and 0 <= seen - t_mode <= 1.2, (t_mode, seen)
 
 
 def test_garbage_on_the_companion_port_is_ignored(tmp_path: Path):

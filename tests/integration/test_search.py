@@ -17,7 +17,12 @@ OFFSIDE = {"position_m": [-0.8, 0.0, -1.5], "yaw_rad": 0.0, "airborne": True}
 
 def test_engaged_with_the_target_out_of_view_climbs_finds_it_and_converges(tmp_path: Path):
     profile = derived_profile(tmp_path, {"sitl.scenarios.offside": OFFSIDE})
-    res = fly(tmp_path, scenario="offside", profile=profile, speed=2.0)
+    # Without the estimator's errors: its baro offset settling lifts the truth before the
+    # companion engages, and the target is then in view at once (no search to test).
+    res = fly(
+        tmp_path, scenario="offside", profile=profile, speed=2.0,
+        sitl_args=("--set", "estimator.enabled=false"),
+    )  # fmt: skip
     seq = [tr["to"] for tr in (res.companion or {}).get("transitions", [])]
     assert seq[seq.index("priming") + 1] == "searching", seq
     assert "servoing" in seq and "target_lost" not in seq and "aborting" not in seq

@@ -50,8 +50,11 @@ def test_check_reports_link_camera_and_detection(sitl, capsys) -> None:
     # window long enough for the slowest (HOME_POSITION, 0.5 Hz); the SITL's own 1 Hz ones
     # at 1 Hz, whatever the window's edges.
     wanted = load_link_config(PROFILE).stream_rates_hz
-    for name in ("ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "HOME_POSITION"):
+    for name in ("ATTITUDE_QUATERNION", "LOCAL_POSITION_NED"):
         assert link["rates_hz"][name] == pytest.approx(wanted[name], rel=0.15), name
+    # Three or four HOME_POSITIONs in the window, one of them perhaps the answer to the link's
+    # own REQUEST_MESSAGE at connect: 0.5-0.67 Hz.
+    assert 0.45 <= link["rates_hz"]["HOME_POSITION"] <= 0.7
     for name in ("SYSTEM_TIME", "GPS_RAW_INT"):
         assert link["rates_hz"][name] == pytest.approx(1.0, rel=0.05), name
     assert cam["resolution_px"] == [648, 486] and cam["binning"] == 4
