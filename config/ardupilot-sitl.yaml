@@ -151,6 +151,6 @@ servo:
   status_rate_hz: 2.0
   velocity_aid:
     enabled: true
-    window_s: 0.3
-    tau_s: 0.2
+    window_s: 0.5
+    tau_s: 1.5
     max_error_m_s: 1.5

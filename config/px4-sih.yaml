@@ -145,6 +145,6 @@ servo:
   status_rate_hz: 2.0
   velocity_aid:                   # EKF2 on SIH: 0.14-0.27 m/s off in flight, up to 0.95
     enabled: true
-    window_s: 0.3
-    tau_s: 0.2
+    window_s: 0.5
+    tau_s: 1.5
     max_error_m_s: 1.5

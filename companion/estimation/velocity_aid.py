@@ -43,14 +43,21 @@ class VelocityAidConfig:
     ``enabled``: subtract the measured velocity error; ``window_s``: the frames compared are
     this far apart (s, autopilot time; shorter follows faster, longer averages the image's
     noise: 0.3 s gives about 5 mm/s at 3 m height); ``tau_s``: the time constant of the
-    error's low pass (s; PX4's errors stayed correlated for 1.5-4 s); ``max_error_m_s``: a
+    error's low pass (s; PX4's errors stayed correlated for 1.5-4 s). Slow on purpose: an
+    EKF's error follows the vehicle's accelerations, and an estimate that chases it feeds it
+    back into the loop. Paper flights in the SITL with PX4-like errors, 3 per setting
+    (window 0.5 s but the first): attitude output, tau 0.2 s (window 0.3 s) 1 of 3 crossed 0.5
+    m/s by 0.63 at the input bounds; 0.8 s and 1.5 s none (margins +0.024-0.038 m/s); velocity
+    output, 0.8 s 3 of 3 crossed by 0.06-0.12, 1.5 s none (+0.023-0.039, 0.006-0.019 m off),
+    3 s none (+0.042-0.046, but 0.02-0.037 m off). Without the aid 3 of 3 lost the target.
+    ``max_error_m_s``: a
     measured error beyond this (m/s, any axis) is a mismatched frame (a wrong detection, a
     target that moved), not the autopilot's, and restarts the estimate.
     """
 
     enabled: bool = True
-    window_s: float = field(default=0.3, metadata=positive())
-    tau_s: float = field(default=0.2, metadata=non_negative())
+    window_s: float = field(default=0.5, metadata=positive())
+    tau_s: float = field(default=1.5, metadata=non_negative())
     max_error_m_s: float = field(default=1.5, metadata=positive())
 
 

@@ -66,14 +66,18 @@ def test_a_steady_error_is_measured_while_the_vehicle_moves(yaw_rate: float) -> 
 
 
 def test_a_changing_error_is_followed_within_its_time_constant() -> None:
-    # PX4's errors wander with a correlation time of 1.5-4 s: a 0.4 m/s swing over 3 s.
-    def bias(t: float) -> np.ndarray:
-        return np.array([0.2 * math.sin(math.pi * t / 3), 0.0, 0.0])
+    # An error that steps by 0.3 m/s (an EKF correcting itself): followed without overshoot,
+    # to within 0.05 m/s three time constants after the step's window has passed.
+    cfg = VelocityAidConfig()
 
-    t, err, truth = _fly(bias, lambda t: np.array([0.1, 0.0, 0.0]), lambda t: 0.0, seconds=6)
-    late = t > 1.0
-    assert np.max(np.abs(err[late, 0] - truth[late, 0])) < 0.1
-    assert np.max(np.abs(err[late, 1:])) < 1e-6
+    def bias(t: float) -> np.ndarray:
+        return np.array([0.0 if t < 2.0 else 0.3, 0.0, 0.0])
+
+    t, err, _ = _fly(bias, lambda t: np.array([0.1, 0.0, 0.0]), lambda t: 0.0, seconds=10)
+    after = t > 2.0 + cfg.window_s + 3 * cfg.tau_s
+    np.testing.assert_allclose(err[after, 0], 0.3, atol=0.05)
+    assert np.all(err[:, 0] <= 0.3 + 1e-9) and np.all(np.diff(err[t > 2.0, 0]) >= -1e-9)
+    assert np.max(np.abs(err[:, 1:])) < 1e-6
 
 
 def test_a_frame_that_does_not_fit_restarts_the_estimate() -> None:
