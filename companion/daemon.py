@@ -394,13 +394,17 @@ class Companion:
                 st.rejected[key] = st.rejected.get(key, 0) + 1
 
     async def _attitude_at(self, t_us: int) -> None:
-        """Wait (up to ATTITUDE_WAIT_S, local) until the attitude telemetry reaches ``t_us``:
-        a camera that delivers a frame before the autopilot's attitude at its capture time
-        arrives (a follower camera on the simulator's truth, about 25 % of PX4 SIH's frames)
-        would otherwise have it rejected as newer than every attitude."""
+        """Wait until the attitude telemetry reaches ``t_us``, while the autopilot's clock is
+        less than ATTITUDE_WAIT_S past it (and as long in local time): a camera that delivers a
+        frame before the autopilot's attitude of its capture time (a follower camera on the
+        simulator's truth, about 5 % of PX4 SIH's frames) would otherwise have it rejected as
+        newer than every attitude; an attitude stream that lags for good (MAVSDK's queues on a
+        busy host) is not waited for."""
+        wait_us = ATTITUDE_WAIT_S * 1e6
         end = time.monotonic() + ATTITUDE_WAIT_S
         while (att := self.link.state.attitude) is None or att.time_us < t_us:
-            if time.monotonic() >= end:
+            now = self.link.autopilot_time_us()
+            if time.monotonic() >= end or now is None or now >= t_us + wait_us:
                 return  # the pipeline decides: held briefly, or rejected as too new
             await asyncio.sleep(0.002)
 
