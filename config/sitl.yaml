@@ -18,7 +18,14 @@ sitl:
     mass_kg: 1.2
     inertia_kg_m2: [0.013, 0.013, 0.023]
     physics_rate_hz: 250
-  disturbance:
+    # Drag on the velocity relative to the air (docs/sitl-wind.md), per body FRD axis:
+    # linear rotor drag (N per m/s) and quadratic parasitic drag 0.5 rho CdA |v| v (m^2).
+    # 3 m/s of wind push this vehicle with about 0.3 m/s^2; in calm air the quadratic term is
+    # below 0.005 m/s^2 at servoing speeds. Zero both for a drag-free vehicle.
+    linear_drag_n_s_m: [0.05, 0.05, 0.08]
+    drag_cd_area_m2: [0.04, 0.04, 0.06]
+    air_density_kg_m3: 1.225
+  disturbance:                 # an acceleration (m/s^2 NED) added to the dynamics
     type: none
   estimator:                   # what the autopilot flies on and reports: the truth with an EKF's
     enabled: true              # errors (false: truth plus sensor_noise's white noise only)
@@ -42,6 +49,17 @@ sitl:
     # tilt_tau_s: 10.0
     # baro_offset_m: 0.8                 # altitude estimate above the truth at boot (m),
     # baro_tau_s: 35.0                   # settling exponentially
+  wind:                        # the air's velocity (m/s NED), felt through the vehicle's drag;
+                               # a scenario's wind: replaces this one (docs/sitl-wind.md)
+    steady_m_s: [0.0, 0.0, 0.0]  # e.g. [3, 0, 0]: air moving north at 3 m/s
+    turbulence: none           # Dryden: light | moderate | severe, or custom with
+                               # turbulence_sigma_m_s: [su, sv, sw]
+    turbulence_length_m: [200.0, 200.0, 50.0]  # L_u L_v L_w (low altitude)
+    airspeed_m_s: null         # Dryden's speed V (time scales L/V); null: the vehicle's speed
+    min_airspeed_m_s: 3.0      # through the steady wind, at least this (hover)
+    gust_amplitude_m_s: [0.0, 0.0, 0.0]  # one 1-cosine gust, peak (m/s NED); with
+    gust_start_s: null         # a start (s) and gust_duration_s (s) or gust_length_m (m)
+    seed: 0
   camera:
     <<: *camera
     frame_rate_hz: 10

@@ -32,8 +32,18 @@ class VehicleConfig:
     # Yaw reaction torque per newton of rotor thrust (N m / N).
     rotor_torque_coeff_m: float = field(default=0.016, metadata=positive())
     motor_time_constant_s: float = field(default=0.02, metadata=positive())
-    # Linear drag per axis in body FRD (N per m/s).
-    linear_drag_n_s_m: tuple[float, float, float] = (0.05, 0.05, 0.08)
+    # Drag on the velocity relative to the air, v_rel = v - wind (docs/sitl-wind.md), per axis
+    # of body FRD. Linear (rotor drag, N per m/s): F = -k v_rel. Quadratic (parasitic drag of
+    # the frame): F = -0.5 rho CdA |v_rel| v_rel with CdA in m^2. Together about 0.3 m/s^2 on a
+    # 1.2 kg vehicle in a 3 m/s wind; without wind the quadratic term is below 0.005 m/s^2 at
+    # the 0.45 m/s of a servoing flight, so flights in calm air barely change.
+    linear_drag_n_s_m: tuple[float, float, float] = field(
+        default=(0.05, 0.05, 0.08), metadata=check(lambda v: min(v) >= 0, "must be >= 0")
+    )
+    drag_cd_area_m2: tuple[float, float, float] = field(
+        default=(0.04, 0.04, 0.06), metadata=check(lambda v: min(v) >= 0, "must be >= 0")
+    )
+    air_density_kg_m3: float = field(default=1.225, metadata=positive())
     physics_rate_hz: float = field(
         default=250.0, metadata=check(lambda v: v >= 250, "must be >= 250")
     )
@@ -87,6 +97,82 @@ class DisturbanceConfig:
     gust_start_s: float | None = None
     gust_duration_s: float = field(default=1.0, metadata=positive())
     seed: int = 0
+
+
+# Dryden low-altitude turbulence intensities (sigma_u, sigma_v, sigma_w in m/s) at about 50 m
+# (Beard & McLain, Small Unmanned Aircraft, table 4.1: light and moderate). The handbook's
+# levels scale with the wind at 20 ft, 15 / 30 / 45 kt: severe is three times light.
+TURBULENCE_SIGMA_M_S: dict[str, tuple[float, float, float]] = {
+    "light": (1.06, 1.06, 0.7),
+    "moderate": (2.12, 2.12, 1.4),
+    "severe": (3.18, 3.18, 2.1),
+}
+
+
+def _all_positive(v: tuple[float, ...]) -> bool:
+    return min(v) > 0
+
+
+@dataclass(frozen=True)
+class WindConfig:
+    """The air's velocity (m/s, NED): steady + Dryden turbulence + one 1-cosine gust, summed.
+
+    The vehicle feels it through its drag on v - wind (``vehicle.linear_drag_n_s_m``,
+    ``vehicle.drag_cd_area_m2``); docs/sitl-wind.md. Turbulence components are along the
+    steady wind's horizontal direction (u; north without one), 90 deg right of it (v) and
+    down (w). Dryden's spectra are spatial: the time scales are L / V with V the airspeed
+    ``airspeed_m_s``, or, if null, the vehicle's speed through the steady wind, at least
+    ``min_airspeed_m_s`` (a hovering vehicle in calm air still sees the turbulence change).
+    """
+
+    steady_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    turbulence: Literal["none", "light", "moderate", "severe", "custom"] = "none"
+    # (sigma_u, sigma_v, sigma_w) in m/s, with turbulence: custom only.
+    turbulence_sigma_m_s: tuple[float, float, float] | None = field(
+        default=None, metadata=check(lambda v: min(v) >= 0, "must be >= 0")
+    )
+    # Scale lengths (L_u, L_v, L_w) in m; the defaults are the low-altitude ones (about 50 m).
+    turbulence_length_m: tuple[float, float, float] = field(
+        default=(200.0, 200.0, 50.0), metadata=check(_all_positive, "must be > 0")
+    )
+    # A fixed airspeed makes the turbulence (and a gust given by length) depend on seed and t
+    # only; null: the vehicle's airspeed, so also on the flown path.
+    airspeed_m_s: float | None = field(default=None, metadata=positive())
+    min_airspeed_m_s: float = field(default=3.0, metadata=positive())
+    # One gust: amplitude * (1 - cos(2 pi x)) / 2 for x in [0, 1], the fraction of its duration
+    # (s) or of its length (m, crossed at the airspeed above) since gust_start_s.
+    gust_amplitude_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    gust_start_s: float | None = field(default=None, metadata=non_negative())
+    gust_duration_s: float | None = field(default=None, metadata=positive())
+    gust_length_m: float | None = field(default=None, metadata=positive())
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        custom = self.turbulence == "custom"
+        if custom and self.turbulence_sigma_m_s is None:
+            raise ProfileError("turbulence_sigma_m_s", "missing (turbulence: custom)")
+        if not custom and self.turbulence_sigma_m_s is not None:
+            raise ProfileError(
+                "turbulence_sigma_m_s", f"only with turbulence: custom, not {self.turbulence!r}"
+            )
+        gust = any(c != 0.0 for c in self.gust_amplitude_m_s)
+        sized = (self.gust_duration_s is not None) + (self.gust_length_m is not None)
+        if gust and self.gust_start_s is None:
+            raise ProfileError("gust_start_s", "missing (gust_amplitude_m_s is set)")
+        if self.gust_start_s is not None and sized != 1:
+            raise ProfileError(
+                "gust_duration_s", "give exactly one of gust_duration_s and gust_length_m"
+            )
+        if self.gust_start_s is None and sized:
+            raise ProfileError("gust_start_s", "missing (the gust has a size)")
+
+    @property
+    def sigma_m_s(self) -> tuple[float, float, float]:
+        """Turbulence intensities (sigma_u, sigma_v, sigma_w) in m/s; zero without turbulence."""
+        if self.turbulence == "custom":
+            assert self.turbulence_sigma_m_s is not None
+            return self.turbulence_sigma_m_s
+        return TURBULENCE_SIGMA_M_S.get(self.turbulence, (0.0, 0.0, 0.0))
 
 
 @dataclass(frozen=True)
@@ -348,6 +434,7 @@ class ScenarioConfig:
     airborne: bool = False
     # When airborne: the autopilot starts armed, holding this pose in AUTO_LOITER.
     disturbance: DisturbanceConfig | None = None
+    wind: WindConfig | None = None  # replaces the sitl: section's wind (docs/sitl-wind.md)
 
 
 @dataclass(frozen=True)
@@ -355,6 +442,7 @@ class SitlConfig:
     vehicle: VehicleConfig = field(default_factory=VehicleConfig)
     autopilot: AutopilotConfig = field(default_factory=AutopilotConfig)
     disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
+    wind: WindConfig = field(default_factory=WindConfig)
     sensor_noise: SensorNoiseConfig = field(default_factory=SensorNoiseConfig)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     target: TargetConfig = field(default_factory=TargetConfig)

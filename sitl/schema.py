@@ -55,6 +55,10 @@ def _convert(tp: Any, value: Any, path: str) -> Any:
     if origin in (typing.Union, types.UnionType):
         if value is None and type(None) in args:
             return None
+        kinds = [arg for arg in args if arg is not type(None)]
+        if len(kinds) == 1:
+            # ``X | None``: X's own error, which names the key inside a section
+            return _convert(kinds[0], value, path)
         errors = []
         for arg in args:
             if arg is type(None):

@@ -1,6 +1,6 @@
 """The SITL main loop: one tick per physics step, in simulation time, paced to ``speed``.
 
-A tick reads top to bottom: disturbance, autopilot (on the last estimate), vehicle step,
+A tick reads top to bottom: disturbance and wind, autopilot (on the last estimate), vehicle step,
 estimator (sensors plus the estimator's errors), MAVLink streams (from the estimate), camera
 (from the truth), truth log, network input. Simulation time is the only clock
 anything outside sees; the wall clock only paces the loop (``speed`` times real time, or as
@@ -33,6 +33,7 @@ from sitl.vehicle.disturbance import make_disturbance
 from sitl.vehicle.estimator import Estimator
 from sitl.vehicle.quadrotor import Quadrotor
 from sitl.vehicle.sensors import Sensors
+from sitl.vehicle.wind import make_wind
 
 log = logging.getLogger("sitl")
 
@@ -82,6 +83,7 @@ class Simulation:
             self.dt,
         )
         self.disturbance = make_disturbance(scenario.disturbance or cfg.disturbance)
+        self.air = make_wind(scenario.wind or cfg.wind)
         who = personality(opts.autopilot)
         self.params = ParamServer(who.params, who.validate, cfg.params, who.bytewise)
         self.autopilot = who.autopilot(cfg.autopilot, cfg.vehicle, self.params.values, self._emit)
@@ -98,7 +100,8 @@ class Simulation:
             cfg.mavlink.home_lat_deg, cfg.mavlink.home_lon_deg, cfg.mavlink.home_alt_m
         )
         self.motor_cmd = (0.0, 0.0, 0.0, 0.0)
-        self.wind = (0.0, 0.0, 0.0)
+        self.wind = (0.0, 0.0, 0.0)  # the disturbance acceleration (m/s^2, NED)
+        self.wind_ned = (0.0, 0.0, 0.0)  # the air's velocity (m/s, NED)
 
         cam_cfg = cfg.camera
         self._target_points = np.array(cfg.target.points_m, dtype=float)
@@ -161,7 +164,9 @@ class Simulation:
         # The autopilot keeps its own loop rates (control_rate_hz etc.); it is cheap between them.
         self.motor_cmd = self.autopilot.update(self.t, self.estimate)
         self.wind = self.disturbance.accel_ned(self.t)
-        self.vehicle.step(self.dt, self.motor_cmd, self.wind)
+        v = self.vehicle
+        self.wind_ned = self.air.update(self.t, v.position_ned, v.velocity_ned)
+        v.step(self.dt, self.motor_cmd, self.wind, self.wind_ned)
         self.t = t
         self.estimate = self.estimator.update(t, self.vehicle)
         assert self.endpoint is not None
@@ -222,6 +227,8 @@ class Simulation:
                 *(a - b for a, b in zip(e.position_ned, v.position_ned, strict=True)),
                 *(a - b for a, b in zip(e.velocity_ned, v.velocity_ned, strict=True)),
                 *(math.remainder(a - b, math.tau) for a, b in zip(att_est, att, strict=True)),
+                *self.wind_ned,
+                *v.drag_accel_ned(self.wind_ned),
             ),
         )
 

@@ -7,7 +7,10 @@ One row per ``1/rate`` s of simulation time. Columns (NED, FRD body, SI units):
 point projects inside the image), ``min_edge_px`` (smallest distance of a projected point to the
 image border, negative when outside), ``frame_number`` (last rendered frame, -1 without camera),
 then the error of the autopilot's estimate (estimate minus truth): ``est_dx est_dy est_dz`` (m),
-``est_dvx est_dvy est_dvz`` (m/s), ``est_droll est_dpitch est_dyaw`` (rad, ZYX, wrapped).
+``est_dvx est_dvy est_dvz`` (m/s), ``est_droll est_dpitch est_dyaw`` (rad, ZYX, wrapped),
+then ``wind_n wind_e wind_d`` (the air's velocity, m/s NED) and ``fwx fwy fwz`` (the drag
+force on the air-relative velocity per mass, m/s^2 NED: the wind's push plus the drag of the
+vehicle's own motion; docs/sitl-wind.md). New columns go at the end: readers index by name.
 """
 
 from __future__ import annotations
@@ -55,6 +58,12 @@ COLUMNS = (
     "est_droll",
     "est_dpitch",
     "est_dyaw",
+    "wind_n",
+    "wind_e",
+    "wind_d",
+    "fwx",
+    "fwy",
+    "fwz",
 )
 
 
@@ -76,7 +85,8 @@ class TruthLog:
 
     def write(self, t: float, row: tuple[Any, ...]) -> None:
         """One row of COLUMNS' values in order; trailing columns a writer has no value for
-        (the follower camera knows no estimate error of the other simulator) are NaN."""
+        (the follower camera knows neither the estimate error nor the wind of the other
+        simulator) are NaN."""
         if len(row) > len(COLUMNS):
             raise ValueError(f"{len(row)} values for {len(COLUMNS)} truth-log columns")
         self._next = max(self._next + self._period, t)

@@ -1,10 +1,11 @@
-"""The simulated vehicle: rigid-body quadrotor, rotors, disturbances, sensor noise and the
-autopilot's estimator."""
+"""The simulated vehicle: rigid-body quadrotor, rotors, disturbances, wind, sensor noise and
+the autopilot's estimator."""
 
 from sitl.vehicle.disturbance import Disturbance, make_disturbance
 from sitl.vehicle.estimator import Estimator, GaussMarkov
 from sitl.vehicle.quadrotor import G, Quadrotor
 from sitl.vehicle.sensors import Estimate, Sensors
+from sitl.vehicle.wind import Wind, make_wind
 
 __all__ = [
     "Disturbance",
@@ -14,5 +15,7 @@ __all__ = [
     "GaussMarkov",
     "Quadrotor",
     "Sensors",
+    "Wind",
     "make_disturbance",
+    "make_wind",
 ]

@@ -1,5 +1,6 @@
-"""Rigid-body quadrotor of the paper's eq. (1) (docs/model.md section 2) with rotor lag, linear
-drag and ground contact.
+"""Rigid-body quadrotor of the paper's eq. (1) (docs/model.md section 2) with rotor lag, drag on
+the air-relative velocity (linear rotor drag and quadratic parasitic drag, docs/sitl-wind.md)
+and ground contact.
 
 One physics step (the order of PX4 SIH): read the motor commands, evolve the rotor thrusts
 (first-order lag, solved exactly), integrate the rigid body with RK4 under the resulting
@@ -47,6 +48,8 @@ class Quadrotor:
         self._fmax = cfg.rotor_thrust_max_n
         self._tau_m = cfg.motor_time_constant_s
         self._drag = tuple(float(v) for v in cfg.linear_drag_n_s_m)
+        # 0.5 rho CdA per body axis (N per (m/s)^2)
+        self._quad = tuple(0.5 * cfg.air_density_kg_m3 * float(v) for v in cfg.drag_cd_area_m2)
         self.rotors = quad_x(cfg.arm_length_m)
         self._rows = wrench_rows(self.rotors, cfg.rotor_torque_coeff_m)
         self.hover_throttle = self._m * G / (4.0 * self._fmax)
@@ -54,7 +57,9 @@ class Quadrotor:
             raise ValueError(
                 f"rotors cannot lift the vehicle: hover throttle {self.hover_throttle:.2f} >= 1"
             )
-        self._deriv = _make_deriv(self._m, self._drag, (self._ixx, self._iyy, self._izz))
+        self._deriv = _make_deriv(
+            self._m, self._drag, self._quad, (self._ixx, self._iyy, self._izz)
+        )
         self._lag_dt = -1.0
         self._lag_half = self._lag_full = 0.0
         self.reset(position_ned, yaw_rad, hovering)
@@ -112,12 +117,15 @@ class Quadrotor:
         dt: float,
         motor_cmd: tuple[float, float, float, float],
         accel_disturbance_ned: tuple[float, float, float],
+        wind_ned: tuple[float, float, float] = (0.0, 0.0, 0.0),
     ) -> None:
         """Advance the truth state by ``dt`` s (one RK4 step).
 
         ``motor_cmd``: normalized rotor commands, clamped to [0, 1] (NaN counts as 0).
         ``accel_disturbance_ned``: acceleration (m/s^2, NED) added to the translational
         dynamics, held over the step.
+        ``wind_ned``: the air's velocity (m/s, NED), held over the step; drag acts on
+        v - wind. On the ground neither moves the vehicle.
         """
         if dt != self._lag_dt:
             self._lag_dt = dt
@@ -155,6 +163,9 @@ class Quadrotor:
         vx, vy, vz = self.velocity_ned
         qw, qx, qy, qz = self.quaternion
         ox, oy, oz = self.rates_frd
+        # the right-hand side sees only the air-relative velocity (its drag); p' = v below
+        nx, ny, nz = wind_ned
+        ux, uy, uz = vx - nx, vy - ny, vz - nz
 
         if self.on_ground:
             # Sitting level on z = 0: lift off only once thrust beats weight (+ disturbance).
@@ -169,21 +180,21 @@ class Quadrotor:
         Th, Xh, Yh, Zh = Tc + dT * eh, Xc + dX * eh, Yc + dY * eh, Zc + dZ * eh
         Tf, Xf, Yf, Zf = Tc + dT * ef, Xc + dX * ef, Yc + dY * ef, Zc + dZ * ef
         h = 0.5 * dt
-        k1 = f(vx, vy, vz, qw, qx, qy, qz, ox, oy, oz, T0, X0, Y0, Z0, wx_d, wy_d, wz_d)
+        k1 = f(ux, uy, uz, qw, qx, qy, qz, ox, oy, oz, T0, X0, Y0, Z0, wx_d, wy_d, wz_d)
         k2 = f(
-            vx + h * k1[0], vy + h * k1[1], vz + h * k1[2],
+            ux + h * k1[0], uy + h * k1[1], uz + h * k1[2],
             qw + h * k1[3], qx + h * k1[4], qy + h * k1[5], qz + h * k1[6],
             ox + h * k1[7], oy + h * k1[8], oz + h * k1[9],
             Th, Xh, Yh, Zh, wx_d, wy_d, wz_d,
         )  # fmt: skip
         k3 = f(
-            vx + h * k2[0], vy + h * k2[1], vz + h * k2[2],
+            ux + h * k2[0], uy + h * k2[1], uz + h * k2[2],
             qw + h * k2[3], qx + h * k2[4], qy + h * k2[5], qz + h * k2[6],
             ox + h * k2[7], oy + h * k2[8], oz + h * k2[9],
             Th, Xh, Yh, Zh, wx_d, wy_d, wz_d,
         )  # fmt: skip
         k4 = f(
-            vx + dt * k3[0], vy + dt * k3[1], vz + dt * k3[2],
+            ux + dt * k3[0], uy + dt * k3[1], uz + dt * k3[2],
             qw + dt * k3[3], qx + dt * k3[4], qy + dt * k3[5], qz + dt * k3[6],
             ox + dt * k3[7], oy + dt * k3[8], oz + dt * k3[9],
             Tf, Xf, Yf, Zf, wx_d, wy_d, wz_d,
@@ -225,14 +236,35 @@ class Quadrotor:
         self.rates_frd = (ox, oy, oz)
         # reconstruct_sensors_signals: specific force in body = (drag + thrust)/m + R^T w
         m = self._m
-        bx, by, bz = _rotate_inv(qw, qx, qy, qz, vx, vy, vz)
+        dx, dy, dz = self._drag_frd(qw, qx, qy, qz, vx - nx, vy - ny, vz - nz)
         ex, ey, ez = _rotate_inv(qw, qx, qy, qz, wx_d, wy_d, wz_d)
-        dx, dy, dz = self._drag
-        self.specific_force_frd = (
-            -dx * bx / m + ex,
-            -dy * by / m + ey,
-            (-dz * bz - Tf) / m + ez,
+        self.specific_force_frd = (dx / m + ex, dy / m + ey, (dz - Tf) / m + ez)
+
+    def _drag_frd(
+        self, qw: float, qx: float, qy: float, qz: float, ux: float, uy: float, uz: float
+    ) -> tuple[float, float, float]:
+        """Drag force (N, body FRD) at attitude q for the air-relative velocity u (m/s NED)."""
+        bx, by, bz = _rotate_inv(qw, qx, qy, qz, ux, uy, uz)
+        speed = math.sqrt(bx * bx + by * by + bz * bz)
+        (kx, ky, kz), (cx, cy, cz) = self._drag, self._quad
+        return (
+            -(kx + cx * speed) * bx,
+            -(ky + cy * speed) * by,
+            -(kz + cz * speed) * bz,
         )
+
+    def drag_accel_ned(self, wind_ned: tuple[float, float, float]) -> tuple[float, float, float]:
+        """Drag force per mass (m/s^2, NED) now, in the air velocity ``wind_ned`` (m/s, NED);
+        zero on the ground, where the vehicle rests whatever the wind."""
+        if self.on_ground:
+            return (0.0, 0.0, 0.0)
+        qw, qx, qy, qz = self.quaternion
+        vx, vy, vz = self.velocity_ned
+        nx, ny, nz = wind_ned
+        fx, fy, fz = self._drag_frd(qw, qx, qy, qz, vx - nx, vy - ny, vz - nz)
+        m = self._m
+        ax, ay, az = _rotate(qw, qx, qy, qz, fx, fy, fz)
+        return (ax / m, ay / m, az / m)
 
     def _rest(self, px: float, py: float, yaw: float) -> None:
         """Settle on the ground: level attitude keeping the heading ``yaw`` (rad), no motion."""
@@ -246,14 +278,20 @@ class Quadrotor:
 
 
 def _make_deriv(
-    mass: float, drag: tuple[float, float, float], inertia: tuple[float, float, float]
+    mass: float,
+    drag: tuple[float, float, float],
+    quad: tuple[float, float, float],
+    inertia: tuple[float, float, float],
 ) -> Callable[..., tuple[float, ...]]:
-    """The right-hand side of the rigid-body equations with the vehicle's constants bound.
+    """The right-hand side of the rigid-body equations with the vehicle's constants bound:
+    linear drag ``drag`` (N per m/s) and quadratic drag ``quad`` (N per (m/s)^2) per body axis.
 
     A closure over precomputed locals: attribute look-ups in the 4 evaluations per step
     are a measurable share of the step's cost in pure Python.
     """
     kx, ky, kz = (-d / mass for d in drag)
+    cx, cy, cz = (-c / mass for c in quad)
+    sqrt = math.sqrt
     inv_m = 1.0 / mass
     ixx, iyy, izz = inertia
     ax_, ay_, az_ = (izz - iyy) / ixx, (ixx - izz) / iyy, (iyy - ixx) / izz
@@ -278,9 +316,10 @@ def _make_deriv(
         wy: float,
         wz: float,
     ) -> tuple[float, float, float, float, float, float, float, float, float, float]:
-        """Time derivative of (v, q, omega) under thrust T (N) and torques (N m, FRD).
+        """Time derivative of (v, q, omega) under thrust T (N) and torques (N m, FRD);
+        (vx, vy, vz) is the velocity relative to the air (m/s NED), which only drag sees.
 
-        v' = g e3 + R (drag_b - T e3) / m + w        (eq. 1b plus linear drag)
+        v' = g e3 + R (drag_b - T e3) / m + w        (eq. 1b plus drag)
         q' = q (x) (0, omega) / 2                      (eq. 1c in quaternions)
         omega' = I^-1 (tau - omega x I omega)           (eq. 1d)
         """
@@ -297,10 +336,14 @@ def _make_deriv(
         r20 = 2.0 * (xz - wyq)
         r21 = 2.0 * (yz + wxq)
         r22 = 1.0 - 2.0 * (xx + yy)
-        # body-frame force per mass: drag on the body velocity R^T v, thrust along -z
-        fbx = kx * (r00 * vx + r10 * vy + r20 * vz)
-        fby = ky * (r01 * vx + r11 * vy + r21 * vz)
-        fbz = kz * (r02 * vx + r12 * vy + r22 * vz) - T * inv_m
+        # body-frame force per mass: drag on the body airspeed b = R^T v, thrust along -z
+        bx = r00 * vx + r10 * vy + r20 * vz
+        by = r01 * vx + r11 * vy + r21 * vz
+        bz = r02 * vx + r12 * vy + r22 * vz
+        sp = sqrt(bx * bx + by * by + bz * bz)
+        fbx = (kx + cx * sp) * bx
+        fby = (ky + cy * sp) * by
+        fbz = (kz + cz * sp) * bz - T * inv_m
         return (
             r00 * fbx + r01 * fby + r02 * fbz + wx,
             r10 * fbx + r11 * fby + r12 * fbz + wy,
@@ -315,6 +358,20 @@ def _make_deriv(
         )  # fmt: skip
 
     return deriv
+
+
+def _rotate(
+    qw: float, qx: float, qy: float, qz: float, x: float, y: float, z: float
+) -> tuple[float, float, float]:
+    """R(q) (x, y, z): a body FRD vector expressed in NED (q unit, body -> NED)."""
+    tx = 2.0 * (qy * z - qz * y)
+    ty = 2.0 * (qz * x - qx * z)
+    tz = 2.0 * (qx * y - qy * x)
+    return (
+        x + qw * tx + qy * tz - qz * ty,
+        y + qw * ty + qz * tx - qx * tz,
+        z + qw * tz + qx * ty - qy * tx,
+    )
 
 
 def _rotate_inv(

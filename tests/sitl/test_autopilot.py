@@ -539,7 +539,9 @@ def test_offboard_loss_timeout_follows_the_parameter() -> None:
 def test_attitude_thrust_is_linear_in_collective_thrust_as_the_companion_assumes() -> None:
     """docs/model.md section 5: thrust = hover_throttle * (T/m) / g. Tilted at that thrust, the
     vehicle holds altitude and accelerates by g tan(tilt) horizontally."""
-    no_drag = dataclasses.replace(VehicleConfig(), linear_drag_n_s_m=(0.0, 0.0, 0.0))
+    no_drag = dataclasses.replace(
+        VehicleConfig(), linear_drag_n_s_m=(0.0, 0.0, 0.0), drag_cd_area_m2=(0.0, 0.0, 0.0)
+    )
     f = Flight(position=(0.0, 0.0, -20.0), vehicle=no_drag)
     roll, pitch = math.radians(5.0), math.radians(-3.0)
     q = from_euler(roll, pitch, 0.0)

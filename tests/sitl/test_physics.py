@@ -13,7 +13,9 @@ from sitl.config import DisturbanceConfig, SensorNoiseConfig, VehicleConfig
 from sitl.vehicle import G, Quadrotor, Sensors, make_disturbance
 
 DT = 1.0 / 250.0
-NO_DRAG = dataclasses.replace(VehicleConfig(), linear_drag_n_s_m=(0.0, 0.0, 0.0))
+NO_DRAG = dataclasses.replace(
+    VehicleConfig(), linear_drag_n_s_m=(0.0, 0.0, 0.0), drag_cd_area_m2=(0.0, 0.0, 0.0)
+)
 ZERO = (0.0, 0.0, 0.0)
 
 
@@ -81,7 +83,7 @@ def test_free_fall_matches_g() -> None:
 
 
 def test_linear_drag_gives_terminal_velocity() -> None:
-    cfg = dataclasses.replace(VehicleConfig(), linear_drag_n_s_m=(0.3, 0.3, 0.6))
+    cfg = dataclasses.replace(NO_DRAG, linear_drag_n_s_m=(0.3, 0.3, 0.6))
     veh = Quadrotor(cfg, (0.0, 0.0, -1e4), 0.0, hovering=False)
     fly(veh, 40.0, (0.0,) * 4, dt=0.01)
     assert veh.velocity_ned[2] == pytest.approx(cfg.mass_kg * G / 0.6, rel=1e-3)
