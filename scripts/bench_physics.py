@@ -20,27 +20,44 @@ import time
 from sitl.autopilot import Autopilot
 from sitl.autopilot.params import default_values
 from sitl.autopilot.quat import euler_of, from_euler
-from sitl.config import AutopilotConfig, DisturbanceConfig, SensorNoiseConfig, VehicleConfig
-from sitl.vehicle import Quadrotor, Sensors, make_disturbance
+from sitl.config import (
+    AutopilotConfig,
+    DisturbanceConfig,
+    SensorNoiseConfig,
+    VehicleConfig,
+    WindConfig,
+)
+from sitl.vehicle import Quadrotor, Sensors, make_disturbance, make_wind
 
 DT = 1.0 / 250.0
 PAPER_W = DisturbanceConfig(type="bounded_random", w_bar=0.015, hold_s=0.5, seed=7)
+# 5 m/s of air with moderate Dryden turbulence (docs/sitl-wind.md), the airspeed the vehicle's
+WINDY = WindConfig(steady_m_s=(3.0, 4.0, 0.0), turbulence="moderate", seed=1)
 
 
 class World:
-    def __init__(self, ap_cfg=None, noise=None, dist=PAPER_W, pos=(-1.0, -0.6, -3.0), yaw=-0.174):
+    def __init__(
+        self, ap_cfg=None, noise=None, dist=PAPER_W, pos=(-1.0, -0.6, -3.0), yaw=-0.174, wind=None
+    ):
         vc = VehicleConfig()
         self.veh = Quadrotor(vc, pos, yaw, hovering=True)
         self.ap = Autopilot(ap_cfg or AutopilotConfig(), vc, default_values(), lambda s, t: None)
         self.sens = Sensors(noise or SensorNoiseConfig())
         self.dist = make_disturbance(dist)
+        self.air = make_wind(wind or WindConfig())
         self.ap.start_airborne(0.0, pos, yaw)
         self.t = 0.0
         self.est = self.sens.measure(self.veh)
 
     def step(self) -> None:
         m = self.ap.update(self.t, self.est)
-        self.veh.step(DT, m, self.dist.accel_ned(self.t))
+        v = self.veh
+        v.step(
+            DT,
+            m,
+            self.dist.accel_ned(self.t),
+            self.air.update(self.t, v.position_ned, v.velocity_ned),
+        )
         self.t += DT
         self.est = self.sens.measure(self.veh)
 
@@ -78,7 +95,7 @@ def time_scenario(name: str, seconds: float) -> dict[str, float]:
         ap_cfg = dataclasses.replace(AutopilotConfig(), control_rate_hz=100.0)
     if name == "hold, sensor noise":
         noise = SensorNoiseConfig(attitude_rad=0.002, rate_rad_s=0.01, velocity_m_s=0.02)
-    w = World(ap_cfg=ap_cfg, noise=noise)
+    w = World(ap_cfg=ap_cfg, noise=noise, wind=WINDY if name.startswith("hold, wind") else None)
     send = None
     if name.startswith("offboard"):
         send = _senders(w)[name.split()[1].split("+")[0]]
@@ -99,16 +116,17 @@ def time_scenario(name: str, seconds: float) -> dict[str, float]:
     # instrumented run: where the time goes
     pc = time.perf_counter_ns
     t_veh = t_ap = t_rest = 0
-    veh, ap, sens, dist = w.veh, w.ap, w.sens, w.dist
+    veh, ap, sens, dist, air = w.veh, w.ap, w.sens, w.dist, w.air
     for k in range(n):
         if send is not None and k % every == 0:
             send()
         a = pc()
         m = ap.update(w.t, w.est)
         b = pc()
-        wind = dist.accel_ned(w.t)
+        accel = dist.accel_ned(w.t)
+        wind = air.update(w.t, veh.position_ned, veh.velocity_ned)
         c = pc()
-        veh.step(DT, m, wind)
+        veh.step(DT, m, accel, wind)
         d = pc()
         w.t += DT
         w.est = sens.measure(veh)
@@ -214,6 +232,7 @@ def main() -> None:
         "hold, paper disturbance",
         "hold, inner loop 100 Hz",
         "hold, sensor noise",
+        "hold, wind 5 m/s + Dryden",
         "offboard velocity+accel",
         "offboard attitude",
     ]
@@ -264,6 +283,7 @@ def main() -> None:
         "ms_per_sim_second": round(hold["us_per_step"] * 250 / 1000, 2),
         "realtime_factor": round(hold["realtime_x"], 1),
         "worst_us_per_step": round(max(r["us_per_step"] for r in timings.values()), 2),
+        "us_per_step_wind": round(timings["hold, wind 5 m/s + Dryden"]["us_per_step"], 2),
         **{k: round(v, 4) for k, v in figures.items()},
     }
     print(json.dumps(result))
