@@ -80,12 +80,12 @@ class Airspeed:
 
 def _p_tail(x: float, m: int) -> float:
     """1 - e^-x sum_{j<=m} x^j / j!: the exact noise variances below, accurate as x -> 0."""
-    if x > 1.0:
-        term, total = 1.0, 1.0
+    if x > 1.0:  # no cancellation to fear
+        term = total = 1.0
         for j in range(1, m + 1):
             term *= x / j
             total += term
-        return -math.expm1(-x) if m == 0 else 1.0 - math.exp(-x) * total
+        return 1.0 - math.exp(-x) * total
     # e^-x sum_{j>m} x^j / j!, whose terms fall at least as fast as x^j / j!
     term = 1.0
     for j in range(1, m + 2):
