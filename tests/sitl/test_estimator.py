@@ -455,7 +455,8 @@ def test_an_airborne_start_holds_where_it_believes_and_the_truth_log_keeps_the_t
     header = list(cols)
     assert header == list(COLUMNS)
     est = ["est_dx", "est_dy", "est_dz", "est_dvx", "est_dvy", "est_dvz"]
-    assert header[-9:] == [*est, "est_droll", "est_dpitch", "est_dyaw"]  # appended last
+    # appended after the older columns (the wind's come after them)
+    assert header[27:36] == [*est, "est_droll", "est_dpitch", "est_dyaw"]
     assert header.index("frame_number") == 26  # the older columns where they were
     # The truth at the scenario's pose (it does not descend by the baro's 0.8 m) ...
     assert cols["z"][0] == pytest.approx(-3.0) and max(abs(z + 3.0) for z in cols["z"]) < 0.1

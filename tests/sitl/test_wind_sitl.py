@@ -19,11 +19,14 @@ WIND_COLUMNS = ("wind_n", "wind_e", "wind_d", "fwx", "fwy", "fwz")
 
 
 def run_sitl(truth: Path, *args: str, seconds: float = 20.0) -> dict[str, np.ndarray]:
+    """Fly the `desired` scenario (hovering at (0, 0, -1)) on the truth: the estimator's errors
+    (sitl.estimator) would move the held pose by decimetres, which is not the wind's doing."""
     proc = subprocess.run(
         [
             sys.executable, "-m", "sitl", "--profile", str(PROFILE),
             "--instance", str(free_instance()), "--no-camera", "--scenario", "desired",
-            "--speed", "inf", "--duration", str(seconds), "--truth-log", str(truth), *args,
+            "--speed", "inf", "--duration", str(seconds), "--truth-log", str(truth),
+            "--set", "estimator.enabled=false", *args,
         ],
         cwd=ROOT, capture_output=True, text=True, timeout=120,
     )  # fmt: skip
