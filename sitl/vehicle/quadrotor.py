@@ -236,9 +236,15 @@ class Quadrotor:
         self.rates_frd = (ox, oy, oz)
         # reconstruct_sensors_signals: specific force in body = (drag + thrust)/m + R^T w
         m = self._m
-        dx, dy, dz = self._drag_frd(qw, qx, qy, qz, vx - nx, vy - ny, vz - nz)
+        bx, by, bz = _rotate_inv(qw, qx, qy, qz, vx - nx, vy - ny, vz - nz)
+        sp = math.sqrt(bx * bx + by * by + bz * bz)
+        (kx, ky, kz), (cx, cy, cz) = self._drag, self._quad
         ex, ey, ez = _rotate_inv(qw, qx, qy, qz, wx_d, wy_d, wz_d)
-        self.specific_force_frd = (dx / m + ex, dy / m + ey, (dz - Tf) / m + ez)
+        self.specific_force_frd = (
+            -(kx + cx * sp) * bx / m + ex,
+            -(ky + cy * sp) * by / m + ey,
+            (-(kz + cz * sp) * bz - Tf) / m + ez,
+        )
 
     def _drag_frd(
         self, qw: float, qx: float, qy: float, qz: float, ux: float, uy: float, uz: float
