@@ -47,6 +47,7 @@ from companion.servo import (
     brake_input,
     bridge_features,
     displacement_ned,
+    hold_safe_input,
     horizontal_jerk_v,
     measured_accel_v,
     plan_step,
@@ -614,7 +615,7 @@ class Companion:
             u = result.u
             self._last_result = result
             self._last_result_us = now_us
-        sent = self._apply_input(t_us, u, yaw)
+        sent = self._apply_input(t_us, u, yaw, x[4:7])
         # A velocity target starts from the measured velocity: the autopilot's velocity loop
         # closes on that, not on the NMPC's lag-settled one.
         sp = self._setpoint(u, sent, x_measured, yaw)
@@ -749,7 +750,7 @@ class Companion:
             yaw = yaw_of(st.attitude.q)
             x = state_vector(self._feature.s, self._velocity_ned(), yaw)
             u = np.asarray(u_pred[k], dtype=float)
-            sent = self._apply_input(t0_us + int(k * delta_us), u, yaw)
+            sent = self._apply_input(t0_us + int(k * delta_us), u, yaw, x[4:7])
             self.link.set_setpoint(self._setpoint(u, sent, x, yaw))
 
     def _bridged_features(self, feat: FeatureResult, yaw_now: float, now_us: int) -> np.ndarray:
@@ -769,12 +770,20 @@ class Companion:
         is shifted by it, and the servo sends the NMPC's input less it."""
         return np.concatenate([rz(yaw).T @ self._disturbance.estimate, [0.0]])
 
-    def _sent(self, u: np.ndarray, yaw: float) -> np.ndarray:
+    def _sent(self, u: np.ndarray, yaw: float, v_v: np.ndarray | None = None) -> np.ndarray:
         """What the vehicle is sent for the NMPC's input ``u``: ``u`` less the disturbance
-        estimate (the vehicle then moves as the NMPC's model says), saturated to U."""
+        estimate (the vehicle then moves as the NMPC's model says), saturated to U and, with
+        the velocity ``v_v`` (m/s, V) it is sent at, to what is safe to hold
+        (:func:`companion.servo.hold_safe_input`)."""
         assert self.nmpc is not None
-        return np.clip(np.asarray(u, dtype=float) - self._input_offset(yaw), -self.nmpc.u_max,
-                       self.nmpc.u_max)  # fmt: skip
+        sent = np.asarray(u, dtype=float) - self._input_offset(yaw)
+        sent = np.clip(sent, -self.nmpc.u_max, self.nmpc.u_max)
+        hold_s = self.profile.servo.hold_safe_s
+        if v_v is not None and hold_s > 0:
+            v_max = np.asarray(self.profile.control.bounds.v_max, dtype=float)
+            sent = hold_safe_input(sent, v_v, self._input_offset(yaw)[:3], v_max, hold_s)
+            sent = np.clip(sent, -self.nmpc.u_max, self.nmpc.u_max)
+        return sent
 
     def _integrate_sent(self, t_us: int) -> None:
         if self._sent_us is not None:
@@ -786,11 +795,14 @@ class Companion:
         self._integrate_sent(t_us)
         self._disturbance.update(t_us, w_ned)
 
-    def _apply_input(self, t_us: int, u: np.ndarray, yaw: float) -> np.ndarray:
-        """The NMPC's input ``u`` is commanded from ``t_us`` (autopilot time) on; returns what
-        is sent for it (:meth:`_sent`)."""
+    def _apply_input(
+        self, t_us: int, u: np.ndarray, yaw: float, v_v: np.ndarray | None = None
+    ) -> np.ndarray:
+        """The NMPC's input ``u`` is commanded from ``t_us`` (autopilot time) on, at velocity
+        ``v_v`` (m/s, V; the settled one where known); returns what is sent for it
+        (:meth:`_sent`)."""
         self._last_u = np.asarray(u, dtype=float)
-        sent = self._sent(self._last_u, yaw)
+        sent = self._sent(self._last_u, yaw, v_v)
         self._last_sent = sent
         self._vertical.command(t_us, float(sent[2]))
         self._integrate_sent(t_us)

@@ -63,6 +63,9 @@ class ServoConfig:
     within the first of the reference (s1..s3 in units of z*: 0.02 is 2 cm at z* = 1 m; s4 in
     rad), every velocity within the second (m/s, V) and the disturbance estimate settled, for
     ``supervisor.converged_dwell_s``.
+    ``hold_safe_s``: every input sent is one the vehicle may hold this long (s) from the
+    velocity it is sent at without leaving the velocity bound (an autopilot holds the last
+    setpoint until the next; a starved companion sends it late); 0 = no such clip.
     """
 
     predict_latency: bool = True
@@ -78,6 +81,7 @@ class ServoConfig:
     disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
     converged_tolerance: float = field(default=0.02, metadata=non_negative())
     converged_velocity_m_s: float = field(default=0.05, metadata=non_negative())
+    hold_safe_s: float = field(default=0.2, metadata=non_negative())
 
 
 @dataclass(frozen=True)

@@ -239,6 +239,31 @@ def brake_input(x: np.ndarray, u_max: np.ndarray) -> np.ndarray:
     return np.clip(u, -np.asarray(u_max, dtype=float), np.asarray(u_max, dtype=float))
 
 
+def hold_safe_input(
+    h_sent: np.ndarray,
+    v_v: np.ndarray,
+    d_v: np.ndarray,
+    v_max: np.ndarray,
+    hold_s: float,
+) -> np.ndarray:
+    """The input sent (4,: h m/s^2 in V, yaw rate) with each h axis clipped so that holding it
+    for ``hold_s`` seconds from the velocity ``v_v`` (m/s, V), with the disturbance estimate
+    ``d_v`` (m/s^2, V) acting too, keeps ``|v| <= v_max`` (m/s, V): an autopilot holds an
+    attitude setpoint until the next one, and a companion starved of CPU (a loaded or slow
+    computer: frozen for tens of ms, a CPU quota's 70 ms) sends the next one late. Never
+    clipped inward beyond braking: the allowed range always contains the input that brings v
+    back inside in ``hold_s``."""
+    out = np.array(h_sent, dtype=float)
+    v = np.asarray(v_v, dtype=float)
+    lim = np.asarray(v_max, dtype=float)
+    d = np.asarray(d_v, dtype=float)
+    # v + (h + d) hold_s within [-lim, lim]  <=>  h within [(-lim - v)/T - d, (lim - v)/T - d]
+    hi = (lim - v) / hold_s - d
+    lo = (-lim - v) / hold_s - d
+    out[:3] = np.clip(out[:3], np.minimum(lo, hi), np.maximum(hi, lo))
+    return out
+
+
 def setpoint_for(
     u: np.ndarray,
     x: np.ndarray,

@@ -20,6 +20,7 @@ import json
 import math
 import random
 import statistics
+import subprocess
 import sys
 import threading
 import time
@@ -629,7 +630,12 @@ class InstancePool:
 
 
 def run_one(
-    draw: FlightDraw, out: Path, lim: DrawLimits, pool: InstancePool, timeout_s: float
+    draw: FlightDraw,
+    out: Path,
+    lim: DrawLimits,
+    pool: InstancePool,
+    timeout_s: float,
+    cpu_quota: float | None = None,
 ) -> dict[str, Any]:
     """Fly and judge one drawn flight; never raises (a crash is a failed flight)."""
     fdir = out / f"flight{draw.index:04d}"
@@ -645,6 +651,7 @@ def run_one(
             timeout_s=timeout_s,
             instance=n,
             during=hook if draw.faults else None,
+            companion_cpu_quota=cpu_quota,
         )
         result = judge_flight(res, draw, record, lim)
     except Exception as exc:  # a broken flight is a result, not the campaign's end
@@ -908,6 +915,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--profile", type=Path, default=PROFILE)
     p.add_argument("--yaw-max", type=float, default=0.8, help="|initial yaw| bound (rad)")
     p.add_argument("--rejudge", action="store_true", help="judge the flights in --out again")
+    p.add_argument(
+        "--companion-cpu-quota",
+        type=float,
+        help="run each companion in a CPU quota of this fraction of one CPU (cgroup, root)",
+    )
+    p.add_argument("--hogs", type=int, default=0, help="busy processes beside the flights")
     args = p.parse_args(argv)
 
     lim = limits_from_profile(args.profile, yaw_max_rad=args.yaw_max)
@@ -928,13 +941,22 @@ def main(argv: list[str] | None = None) -> int:
     pool = InstancePool()
     results: list[dict[str, Any]] = []
     t0 = time.monotonic()
-    with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as ex:
-        futures = [ex.submit(run_one, d, out, lim, pool, args.flight_timeout) for d in draws]
-        for fut in as_completed(futures):
-            r = fut.result()
-            results.append(r)
-            print(f"flight {r['index']}: {r['outcome']} ({r['wall_s']} s)", flush=True)
-            print(progress_line(len(results), len(draws), results, t0), flush=True)
+    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(args.hogs)]
+    try:
+        with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as ex:
+            futures = [
+                ex.submit(run_one, d, out, lim, pool, args.flight_timeout, args.companion_cpu_quota)
+                for d in draws
+            ]
+            for fut in as_completed(futures):
+                r = fut.result()
+                results.append(r)
+                print(f"flight {r['index']}: {r['outcome']} ({r['wall_s']} s)", flush=True)
+                print(progress_line(len(results), len(draws), results, t0), flush=True)
+    finally:
+        for hog in hogs:
+            hog.kill()
+            hog.wait()
     return write_report(results, out, t0, args.jobs, argv)
 
 

@@ -72,14 +72,17 @@ def terminate(proc: subprocess.Popen[str], timeout: float) -> bool:
 class _Proc:
     """A child process whose output is collected (and echoed if ``echo``) line by line."""
 
-    def __init__(self, name: str, cmd: list[str], log_path: Path, echo: bool) -> None:
+    def __init__(
+        self, name: str, cmd: list[str], log_path: Path, echo: bool, preexec: Any = None
+    ) -> None:
         self.name = name
         self.lines: list[str] = []
         self._log = log_path.open("w")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         self.proc = subprocess.Popen(
-            cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env
-        )
+            cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
+            preexec_fn=preexec,
+        )  # fmt: skip
         self.ready = threading.Event()
         self._echo = echo
         threading.Thread(target=self._pump, daemon=True).start()
@@ -134,10 +137,11 @@ def transition_time(summary: dict[str, Any] | None, state: str, last: bool = Fal
 class FlightControl:
     """What a fault-injecting hook can do mid-flight: wait for the companion to reach a
     supervisor state, send the SITL a command on its GCS link, kill and restart the companion,
-    send garbage to the companion's port."""
+    send garbage to the companion's port. ``quota``: the companion runs in that CPU quota
+    (:class:`cpu_quota.CpuQuota`)."""
 
     def __init__(self, out_dir: Path, profile: Path, instance: int, sitl: _Proc, echo: bool,
-                 companion_args: tuple[str, ...]) -> None:  # fmt: skip
+                 companion_args: tuple[str, ...], quota: Any = None) -> None:  # fmt: skip
         self.out_dir = out_dir
         self.profile = profile
         self.instance = instance
@@ -147,6 +151,7 @@ class FlightControl:
         self.companion: _Proc | None = None
         self.runs = 0
         self._gcs: Any = None
+        self.quota = quota
 
     def start_companion(self) -> _Proc:
         self.runs += 1
@@ -156,7 +161,10 @@ class FlightControl:
             sys.executable, "-m", "companion", "run", "--profile", str(self.profile),
             "--instance", str(self.instance), "--log-dir", str(log_dir), *self.companion_args,
         ]  # fmt: skip
-        self.companion = _Proc(f"companion{self.runs}", cmd, log_dir / "companion.out", self.echo)
+        join = self.quota.join if self.quota is not None else None
+        self.companion = _Proc(
+            f"companion{self.runs}", cmd, log_dir / "companion.out", self.echo, join
+        )
         self.log_dir = log_dir
         return self.companion
 
@@ -202,6 +210,8 @@ class FlightControl:
     def close(self) -> None:
         if self._gcs is not None:
             self._gcs.close()
+        if self.quota is not None:
+            self.quota.close()
 
 
 def fly(
@@ -217,12 +227,16 @@ def fly(
     echo: bool = False,
     during: Any = None,
     camera_follow: tuple[str, ...] | None = None,
+    companion_cpu_quota: float | None = None,
 ) -> FlightResult:
     """Run one flight to the companion's exit (or ``timeout_s`` wall seconds) and judge it.
 
     ``during(ctl: FlightControl)`` may act mid-flight (inject faults, restart the companion);
     it runs in this thread once both processes are up. The flight is judged on the last
     companion's logs.
+
+    ``companion_cpu_quota``: the companion runs in a CPU quota of that fraction of one CPU
+    (:mod:`cpu_quota`, a cgroup: root only).
 
     ``camera_follow``: the SITL runs ``--no-camera`` (its truth log in ``truth_sitl.csv``) and
     ``sitl camera ... --instance N`` with these arguments is the companion's camera; the flight
@@ -254,7 +268,12 @@ def fly(
             camera.stop()
             sitl.stop()
             raise RuntimeError("sitl camera did not start:\n" + "\n".join(camera.lines[-20:]))
-    ctl = FlightControl(out_dir, profile, n, sitl, echo, companion_args)
+    quota = None
+    if companion_cpu_quota is not None:
+        from cpu_quota import CpuQuota
+
+        quota = CpuQuota(companion_cpu_quota, f"companion-{n}")
+    ctl = FlightControl(out_dir, profile, n, sitl, echo, companion_args, quota)
     ctl.start_companion()
     hung = False
     t_end = time.monotonic() + timeout_s

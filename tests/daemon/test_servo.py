@@ -261,3 +261,26 @@ def test_bridged_features_are_the_features_where_the_vehicle_went(then, move, ya
     assert math.remainder(bridged[3] - s_now[3], math.pi / 2) == pytest.approx(0.0, abs=1e-9)
     if move != (0.0, 0.0, 0.0):  # without the bridge the frame's s is off by the motion
         assert np.max(np.abs(s_then[:3] - s_now[:3])) > 0.02
+
+
+def test_an_input_sent_is_safe_to_hold_for_its_time():
+    from companion.servo import hold_safe_input
+
+    v_max = np.array([0.45, 0.45, 0.43])
+    d = np.zeros(3)
+    t = 0.2
+    # From rest: 2 m/s^2 for 0.2 s is 0.4 m/s, inside: untouched.
+    u = np.array([2.0, -2.0, 1.0, 0.2])
+    np.testing.assert_array_equal(hold_safe_input(u, np.zeros(3), d, v_max, t), u)
+    # At 0.4 m/s outward, only 0.25 m/s^2 more is safe for 0.2 s; inward is free.
+    out = hold_safe_input(u, np.array([0.4, 0.4, 0.0]), d, v_max, t)
+    assert out[0] == pytest.approx((0.45 - 0.4) / t) and out[1] == -2.0 and out[3] == 0.2
+    # A disturbance pushing outward takes its share.
+    out = hold_safe_input(u, np.array([0.4, 0.0, 0.0]), np.array([0.1, 0, 0]), v_max, t)
+    assert out[0] == pytest.approx((0.45 - 0.4) / t - 0.1)
+    # Beyond the bound: at least the braking that brings it back in hold_s.
+    out = hold_safe_input(np.array([1.0, 0, 0, 0]), np.array([0.6, 0, 0]), d, v_max, t)
+    assert out[0] == pytest.approx((0.45 - 0.6) / t)
+    for v in np.linspace(-0.45, 0.45, 7):
+        held = hold_safe_input(u, np.array([v, v, v]), d, v_max, t)
+        assert np.all(np.abs(np.array([v, v, v]) + held[:3] * t) <= v_max + 1e-12)
