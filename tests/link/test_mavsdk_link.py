@@ -244,7 +244,8 @@ def test_telemetry_on_the_autopilot_clock_and_gcs_messages(hover):
         wall, ap, rate, lag_us, samples, gcs_ms = run(scenario())
     finally:
         gcs.close()
-    assert 3.5 < ap / wall < 5.5  # stamps advance at the SITL's speed, not the wall clock's
+    # Stamps advance at the SITL's pace (5x, or less on a loaded host), not the wall clock's.
+    assert 1.3 < ap / wall < 5.5
     assert rate == pytest.approx(ap / wall, rel=0.1)
     assert abs(lag_us) < 200_000  # the link's clock is the autopilot's boot clock
     oldest, newest = history.span_us
@@ -469,8 +470,10 @@ def test_paper_scenario_converges_on_the_mavsdk_backend(tmp_path: Path):
     res = fly(
         tmp_path,
         profile=derived_profile(tmp_path, {"link.backend": "mavsdk"}),
-        speed=4.0,
-        timeout_s=90,
+        # 2x as the pymavlink paper flight: at 4x a loaded 2-core CI host starved the SITL's
+        # camera and MAVSDK's server together (frames 0.25 s old) and the target was lost.
+        speed=2.0,
+        timeout_s=120,
     )
     assert not res.hung, res.notes
     assert res.companion_exit == 0

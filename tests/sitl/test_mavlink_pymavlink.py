@@ -150,7 +150,10 @@ def test_time_fields_are_simulation_time(hover):
     wall0 = time.monotonic()
     b = client.recv("ATTITUDE", cond=lambda m: m.time_boot_ms >= a.time_boot_ms + 2000)
     wall = time.monotonic() - wall0
-    assert (b.time_boot_ms - a.time_boot_ms) / 1000.0 / wall == pytest.approx(5.0, rel=0.35)
+    # The SITL runs at 5x when the host keeps up and slower when it does not (a loaded CI host
+    # held 2.3x): simulation time is faster than the wall clock and never faster than 5x.
+    pace = (b.time_boot_ms - a.time_boot_ms) / 1000.0 / wall
+    assert 1.3 < pace < 5.0 * 1.35
     client.conn.mav.timesync_send(0, 123456789)
     reply = client.recv("TIMESYNC", cond=lambda m: m.ts1 == 123456789)
     assert abs(reply.tc1 / 1e9 - b.time_boot_ms / 1000.0) < 5.0
