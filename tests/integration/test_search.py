@@ -19,8 +19,11 @@ def test_engaged_with_the_target_out_of_view_climbs_finds_it_and_converges(tmp_p
     profile = derived_profile(tmp_path, {"sitl.scenarios.offside": OFFSIDE})
     # Without the estimator's errors: its baro offset settling lifts the truth before the
     # companion engages, and the target is then in view at once (no search to test).
+    # At 1x: from this start (the target half out of view, the image rows infeasible) a cold
+    # solve takes 30-55 ms, past the 25 ms a tick has at 2x, and at 2x 1 run in 2 never
+    # got a solve in time and held (issue: a starved companion).
     res = fly(
-        tmp_path, scenario="offside", profile=profile, speed=2.0,
+        tmp_path, scenario="offside", profile=profile, speed=1.0,
         sitl_args=("--set", "estimator.enabled=false"),
     )  # fmt: skip
     seq = [tr["to"] for tr in (res.companion or {}).get("transitions", [])]
