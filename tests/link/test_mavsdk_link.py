@@ -274,12 +274,17 @@ def test_long_statustexts_reach_the_gcs_in_chunks(hover):
             for text in texts:
                 link.send_statustext(mavlink.MAV_SEVERITY_NOTICE, text)
             src = (hover.system_id, 191)
+
+            def ours() -> list[str]:
+                # Only this test's texts: the link reports other things of its own (an ack
+                # it saw) that may arrive before them.
+                got = reassemble_statustexts(gcs.of("STATUSTEXT", src=src))
+                return [t for t in got if t.startswith("IBVS: ")]
+
             await wait_until(
-                lambda: len(reassemble_statustexts(gcs.of("STATUSTEXT", src=src))) >= 3,
-                5.0,
-                "three reassembled STATUSTEXTs at the GCS",
+                lambda: len(ours()) >= 3, 5.0, "three reassembled STATUSTEXTs at the GCS"
             )
-            return reassemble_statustexts(gcs.of("STATUSTEXT", src=src))
+            return ours()
         finally:
             await link.close()
 
