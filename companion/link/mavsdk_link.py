@@ -93,6 +93,7 @@ sdk_log = logging.getLogger("companion.link.mavsdk")
 YAW_LEAD_S = 0.35
 WATCHDOG_CHECKS = 4  # watchdog checks per watchdog_s
 TLOG_FLUSH_S = 1.0  # local s between flushes of the relay's .tlog
+OUTBOX = 64  # messages queued for mavlink_direct before new ones are dropped (logged)
 ARDUCOPTER_REFUSAL = (
     "link.backend: mavsdk with link.autopilot: arducopter (an ArduPilot HEARTBEAT) is not"
     " supported: MAVSDK 4's offboard asks ArduCopter for GUIDED only (no attitude setpoints,"
@@ -203,6 +204,7 @@ class MavsdkLink(TelemetryWaits):
         self._direct: Any = None
         self._offboard: Any = None  # owned by the sender task only
         self._tasks: set[asyncio.Task[Any]] = set()
+        self._outbox: asyncio.Queue[Any] = asyncio.Queue(OUTBOX)
         self._sender_task: asyncio.Task[None] | None = None
         self._ops: collections.deque[tuple[str, Any]] = collections.deque()
         self._wake = asyncio.Event()
@@ -285,6 +287,7 @@ class MavsdkLink(TelemetryWaits):
         self._spawn(self._homes(), "home")
         self._sender_task = self._spawn(self._sender(), "setpoints")
         self._spawn(self._watchdog(), "watchdog")
+        self._spawn(self._direct_sender(), "direct")
         await self._wait_first_heartbeat(str(self.url))
         if self._ardupilot_seen:
             raise ProfileMismatchError(ARDUCOPTER_REFUSAL)
@@ -722,33 +725,41 @@ class MavsdkLink(TelemetryWaits):
         await self.set_mode(FlightMode.OFFBOARD)
 
     # ------------------------------------------------------------------ GCS helpers
-    def _send_direct(self, msg: Any) -> None:
-        """Queue one MAVLink message through ``mavlink_direct`` (fire and forget, logged)."""
+    def _send_direct(self, *msgs: Any) -> None:
+        """Queue MAVLink messages for ``mavlink_direct`` (fire and forget, logged); one task
+        sends them in order: concurrent calls may reach the autopilot out of order, and a
+        chunked STATUSTEXT whose short last chunk overtakes the others reads cut."""
         from mavsdk.asyncio.plugins.mavlink_direct import MavlinkMessage
 
         self._check_open()
-        fields = {k: v for k, v in msg.to_dict().items() if k != "mavpackettype"}
-        for key, value in fields.items():
-            if isinstance(value, bytes):
-                fields[key] = value.decode("ascii", errors="replace")
-        direct = MavlinkMessage(
-            msg.get_type(), self.cfg.source_system, self.cfg.own_component, 0, 0, json.dumps(fields)
-        )
-
-        async def send() -> None:
+        for msg in msgs:
+            fields = {k: v for k, v in msg.to_dict().items() if k != "mavpackettype"}
+            for key, value in fields.items():
+                if isinstance(value, bytes):
+                    fields[key] = value.decode("ascii", errors="replace")
+            name, own = msg.get_type(), self.cfg.own_component
             try:
-                await self._call(msg.get_type(), self._direct.send_message(direct), 2.0)
+                self._outbox.put_nowait(
+                    MavlinkMessage(name, self.cfg.source_system, own, 0, 0, json.dumps(fields))
+                )
+            except asyncio.QueueFull:
+                self.send_failures += 1
+                log.warning("%s not sent: %d messages queued for MAVSDK", name, OUTBOX)
+
+    async def _direct_sender(self) -> None:
+        """Send the queued messages in their order (see :meth:`_send_direct`)."""
+        while True:
+            m = await self._outbox.get()
+            try:
+                await self._call(m.message_name, self._direct.send_message(m), 2.0)
             except Exception as exc:  # a GCS message must never take the loop down
                 self.send_failures += 1
-                log.warning("%s not sent: %s", msg.get_type(), exc)
-
-        self._spawn(send(), msg.get_type().lower())
+                log.warning("%s not sent: %s", m.message_name, exc)
 
     def send_statustext(self, severity: int, text: str) -> None:
         """STATUSTEXT (MAV_SEVERITY, chunked beyond 50 bytes) through ``mavlink_direct``, which
         carries the text as a JSON string: non-ASCII characters go out as ``?``."""
-        for msg in statustext_messages(self._encoder, severity, ascii_only(text)):
-            self._send_direct(msg)
+        self._send_direct(*statustext_messages(self._encoder, severity, ascii_only(text)))
 
     def send_named_value_float(self, name: str, value: float) -> None:
         """NAMED_VALUE_FLOAT stamped with the autopilot's clock, through ``mavlink_direct``."""
