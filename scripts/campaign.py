@@ -382,12 +382,33 @@ def failsafe_mask(
     return out
 
 
-def _margins(x: np.ndarray, lim: DrawLimits) -> dict[str, float]:
+def _margins(x: np.ndarray, lim: DrawLimits, starts: np.ndarray | None = None) -> dict[str, float]:
+    """Smallest bound - |x_i| per component over the rows ``x``; with ``starts`` (row indices
+    where a commanded stretch begins) a component already outside at a start is judged as
+    :func:`excuse_the_return` says."""
     names = ("s1", "s2", "s3", "s4", "vx", "vy", "vz")
     if not len(x):
         return dict.fromkeys(names, math.inf)
     margins = np.array((*lim.s_max, 0.5, 0.5, 0.5)) - np.abs(x)
+    if starts is not None:
+        margins = excuse_the_return(margins, starts)
     return {n: float(margins[:, i].min()) for i, n in enumerate(names)}
+
+
+def excuse_the_return(margins: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    """``margins`` (rows, components: bound - |x|) with each component that is outside its
+    bound at the first row of a commanded stretch (``starts``: its row indices, ascending)
+    judged against where it was there, ``|x_start| - |x|``, until it is first back inside:
+    the autopilot's failsafe flew it out while the companion was cut off, and a companion
+    that takes it back answers for going no further out, not for where it found it."""
+    out = np.array(margins, dtype=float)
+    ends = [*starts[1:], len(out)]
+    for a, b in zip(starts, ends, strict=True):
+        for i in np.flatnonzero(out[a] < 0):
+            back = np.flatnonzero(margins[a:b, i] >= 0)
+            stop = a + (back[0] if len(back) else b - a)
+            out[a:stop, i] = margins[a:stop, i] - margins[a, i]
+    return out
 
 
 def _true_margins(truth: dict[str, np.ndarray], lo: float, hi: float, lim: DrawLimits):
@@ -414,7 +435,8 @@ def _true_margins(truth: dict[str, np.ndarray], lo: float, hi: float, lim: DrawL
         ]
     )
     ctl = controlled[full]
-    by, by_fs = _margins(x[ctl], lim), _margins(x[~ctl], lim)
+    starts = np.flatnonzero((ctl & ~np.r_[False, ctl[:-1]])[ctl])  # in x[ctl]'s rows
+    by, by_fs = _margins(x[ctl], lim, starts), _margins(x[~ctl], lim)
     view = bool(np.all(truth["points_in_image"][controlled] >= 1))
     edge = float(truth["min_edge_px"][controlled].min()) if controlled.any() else math.inf
     return by, by_fs, view, edge, full
@@ -838,7 +860,9 @@ def report_markdown(summary: dict[str, Any], results: list[dict[str, Any]], cmd:
         "Margins are bound - |value| in the truth (velocity bound 0.5 m/s, crossing below "
         f"-{V_TOL}; inputs below -{U_TOL}) where the companion commands; failsafe windows "
         "(companion gone or link cut, from COM_OF_LOSS_T before the autopilot left OFFBOARD "
-        "until servoing resumed with the target in view; or a pilot's mode) are reported apart.",
+        "until servoing resumed with the target in view; or a pilot's mode) are reported apart; "
+        "a bound the failsafe left crossed counts, once servoing resumed, only if it is "
+        "crossed further before it is back inside.",
         "",
         "## Faults (injected / handled by the specified failsafe)",
         "",

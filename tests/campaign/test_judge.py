@@ -8,6 +8,7 @@ import csv
 import dataclasses
 from pathlib import Path
 
+import numpy as np
 import pytest
 from campaign import (
     HOLD_MODE,
@@ -15,6 +16,7 @@ from campaign import (
     PROFILE,
     Fault,
     draw_flight,
+    excuse_the_return,
     judge_flight,
     limits_from_profile,
 )
@@ -113,3 +115,16 @@ def test_a_pilot_taking_over_between_two_ticks_is_a_handled_takeover(tmp_path: P
     # Taken back after the takeover: not what the failsafe specifies.
     again = judged("servoing", "pilot_took_over", "priming", "servoing", "done")
     assert again == [{"kind": "gcs_takeover", "handled": False}]
+
+
+def test_a_bound_the_failsafe_left_crossed_counts_only_if_crossed_further() -> None:
+    # s1's margin in two commanded stretches (rows 0-5 and 6-8), s2 inside throughout. The
+    # first starts 0.1 outside (a failsafe flew it there): going 0.02 further out counts, the
+    # way back in does not; once inside, leaving again counts in full.
+    s1 = [-0.1, -0.05, -0.12, 0.1, -0.01, 0.2, -0.3, -0.2, 0.05]
+    margins = np.column_stack([s1, np.full(len(s1), 0.5)])
+    out = excuse_the_return(margins, np.array([0, 6]))
+    np.testing.assert_allclose(out[:, 0], [0.0, 0.05, -0.02, 0.1, -0.01, 0.2, 0.0, 0.1, 0.05])
+    np.testing.assert_array_equal(out[:, 1], margins[:, 1])
+    # A stretch that starts inside is judged as it is.
+    np.testing.assert_array_equal(excuse_the_return(margins[3:], np.array([0])), margins[3:])
