@@ -557,8 +557,11 @@ class Companion:
 
     def _hold_setpoint(self) -> Setpoint:
         """Zero velocity, whatever the output mode: a level attitude would keep the vehicle
-        drifting at its last velocity, and PX4 switches loops with the setpoint type."""
-        return hold_velocity()
+        drifting at its last velocity, and PX4 switches loops with the setpoint type. Zero
+        on the truth: the autopilot's measured velocity error is added back (a hold in the
+        estimate's terms drifted 0.05 m/s up in the SITL's PX4 SIH estimator while priming
+        on a loaded host, and 0.7 m/s on PX4's default SIH)."""
+        return hold_velocity(self._aid.error)
 
     async def _servo(self, now_us: int, row: dict[str, Any]) -> None:
         feat = self._feature

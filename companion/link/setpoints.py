@@ -8,6 +8,7 @@ NED z (down) for velocity setpoints, as MAVLink defines them.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink
@@ -89,9 +90,11 @@ Setpoint = AttitudeSetpoint | VelocitySetpoint
 __all__ = ["AttitudeSetpoint", "Setpoint", "VelocitySetpoint", "encode_setpoint", "quat_from_euler"]
 
 
-def hold_velocity() -> VelocitySetpoint:
-    """Hold: zero velocity (NED) and zero yaw rate."""
-    return VelocitySetpoint((0.0, 0.0, 0.0), None, 0.0)
+def hold_velocity(error_ned: Sequence[float] = (0.0, 0.0, 0.0)) -> VelocitySetpoint:
+    """Hold: zero true velocity and zero yaw rate. The target is in the autopilot's terms:
+    ``error_ned`` (m/s, NED), what its velocity estimate has on top of the truth, where
+    measured; its loop, closing on the estimate, then holds the vehicle still."""
+    return VelocitySetpoint(tuple(float(v) for v in error_ned), None, 0.0)
 
 
 def climb_velocity(rate_m_s: float) -> VelocitySetpoint:

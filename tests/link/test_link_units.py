@@ -142,6 +142,7 @@ def test_quat_from_euler_is_zyx(roll, pitch, yaw):
 
 def test_hold_helpers():
     assert hold_velocity() == VelocitySetpoint((0.0, 0.0, 0.0), None, 0.0)
+    assert hold_velocity((0.1, -0.2, 0.05)) == VelocitySetpoint((0.1, -0.2, 0.05), None, 0.0)
     level = hold_attitude(0.5, 0.45)
     assert level.thrust == 0.45 and level.yaw_rate == 0.0
     assert level.q == pytest.approx((math.cos(0.25), 0.0, 0.0, math.sin(0.25)))
