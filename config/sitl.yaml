@@ -47,7 +47,7 @@ sitl:
     # heading_manoeuvre_rate_rad_s: 0.1  # |yaw rate| that starts a manoeuvre
     # tilt_sigma_rad: 0.01               # roll and pitch, each (rad)
     # tilt_tau_s: 10.0
-    # baro_offset_m: 0.8                 # altitude estimate above the truth at boot (m),
+    # baro_offset_m: 0.3                 # altitude estimate above the truth at boot (m),
     # baro_tau_s: 35.0                   # settling exponentially
   wind:                        # the air's velocity (m/s NED), felt through the vehicle's drag;
                                # a scenario's wind: replaces this one (docs/sitl-wind.md)

@@ -227,7 +227,7 @@ class EstimatorErrors:
 # As measured against the truth on this machine: PX4 SIH (quadrotor, EKF2) after yaw
 # manoeuvres 0.04-0.15 rad of heading, up to 0.03 rad of tilt, up to 0.4 m/s of velocity in
 # transients and 0.1-0.3 m/s standing, about 1 m of drift in 5 s holding zero velocity in
-# OFFBOARD, 0.5-0.8 m of altitude for the first 15 s; ArduCopter SITL within 0.02 rad of yaw,
+# OFFBOARD, up to 0.3 m of altitude after boot; ArduCopter SITL within 0.02 rad of yaw,
 # 0.06 m/s, 0.06 m of altitude and 0.05 m of position.
 ESTIMATOR_PRESETS: dict[str, EstimatorErrors] = {
     "px4_sih": EstimatorErrors(
@@ -242,8 +242,10 @@ ESTIMATOR_PRESETS: dict[str, EstimatorErrors] = {
         heading_tau_s=30.0,
         tilt_sigma_rad=0.01,
         tilt_tau_s=10.0,
-        baro_offset_m=0.8,
-        baro_tau_s=35.0,  # 0.5 m high still after 15 s
+        # Measured over PX4 SIH boots: the altitude estimate off by up to 0.3 m at takeoff (the
+        # 0.5-0.8 m first reported did not recur); settling kept from the first report.
+        baro_offset_m=0.3,
+        baro_tau_s=35.0,
     ),
     "ardupilot": EstimatorErrors(
         position_sigma_m=0.02,

@@ -248,9 +248,10 @@ def test_baro_offset_starts_high_and_settles() -> None:
         out = est.update(0.1 * k, veh)
         if k % 50 == 0:
             above[k // 10] = veh.position_ned[2] - out.position_ned[2]  # estimate above truth
-    assert above[0] == pytest.approx(0.8)
-    assert all(0.5 <= above[s] <= 0.8 for s in range(0, 16, 5))  # 0.5-0.8 m for 15 s
-    assert above[35] == pytest.approx(0.8 * math.exp(-1.0))
+    b0 = p.baro_offset_m
+    assert b0 > 0.1 and above[0] == pytest.approx(b0)
+    assert all(above[s] <= above[s - 5] for s in range(5, 151, 5))  # settles, never overshoots
+    assert above[35] == pytest.approx(b0 * math.exp(-1.0))
     assert above[150] < 0.02
 
 
@@ -274,7 +275,7 @@ def test_presets_build_from_the_profile_and_keys_override_them(tmp_path: Path) -
     assert cfg.errors("ardupilot") == ESTIMATOR_PRESETS["ardupilot"]
     px4, ap = ESTIMATOR_PRESETS["px4_sih"], ESTIMATOR_PRESETS["ardupilot"]
     # the measured magnitudes: PX4's errors several times ArduCopter's
-    assert px4.heading_gain > 5 * ap.heading_gain and px4.baro_offset_m > 5 * ap.baro_offset_m
+    assert px4.heading_gain > 5 * ap.heading_gain and px4.baro_offset_m > 4 * ap.baro_offset_m
     assert px4.velocity_bias_sigma_m_s > 5 * ap.velocity_bias_sigma_m_s
 
     def load(section: dict[str, Any]) -> EstimatorConfig:
@@ -458,14 +459,15 @@ def test_an_airborne_start_holds_where_it_believes_and_the_truth_log_keeps_the_t
     # appended after the older columns (the wind's come after them)
     assert header[27:36] == [*est, "est_droll", "est_dpitch", "est_dyaw"]
     assert header.index("frame_number") == 26  # the older columns where they were
-    # The truth at the scenario's pose (it does not descend by the baro's 0.8 m) ...
+    # The truth at the scenario's pose (it does not descend by the baro's offset) ...
     assert cols["z"][0] == pytest.approx(-3.0) and max(abs(z + 3.0) for z in cols["z"]) < 0.1
     xy = zip(cols["x"], cols["y"], strict=True)
     assert max(math.hypot(x + 1.0, y + 0.6) for x, y in xy) < 0.1
-    # ... and the estimate 0.8 m above it, and off in the horizontal
-    assert cols["est_dz"][0] == pytest.approx(-0.8, abs=1e-3)
+    # ... and the estimate the offset above it, and off in the horizontal
+    baro = ESTIMATOR_PRESETS["px4_sih"].baro_offset_m
+    assert cols["est_dz"][0] == pytest.approx(-baro, abs=1e-3)
     assert abs(cols["est_dx"][0]) + abs(cols["est_dy"][0]) > 0.01
-    assert sim.autopilot.home_ned[2] == pytest.approx(-0.8, abs=1e-3)  # the ground, believed
+    assert sim.autopilot.home_ned[2] == pytest.approx(-baro, abs=1e-3)  # the ground, believed
 
 
 @pytest.mark.integration
