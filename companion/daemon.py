@@ -44,7 +44,6 @@ from companion.profile import Profile
 from companion.rotations import roll_pitch_of, yaw_of
 from companion.servo import (
     VerticalLag,
-    brake_input,
     bridge_features,
     displacement_ned,
     hold_safe_input,
@@ -134,6 +133,8 @@ class Stats:
     solves: int = 0
     late_solves: int = 0
     busy_ticks: int = 0  # ticks that found the worker still on an older solve
+    stale_ticks: int = 0  # ticks whose state was older than servo.max_state_age_s: no solve
+    holds: int = 0  # servo ticks that held: no new input and no plan valid for the state
     prepared: int = 0  # preparations between frames that converged (next solve starts there)
     fallbacks: int = 0
     solve_ms: list[float] = dataclasses.field(default_factory=list)
@@ -152,6 +153,8 @@ class Stats:
             "solves": self.solves,
             "late_solves": self.late_solves,
             "busy_ticks": self.busy_ticks,
+            "stale_ticks": self.stale_ticks,
+            "holds": self.holds,
             "prepared": self.prepared,
             "fallbacks": self.fallbacks,
             "solve_ms_median": round(_percentile(self.solve_ms, 50), 4),
@@ -212,6 +215,7 @@ class Companion:
         self._last_result: SolveResult | None = None
         self._solving: asyncio.Future[SolveResult] | None = None
         self._last_result_us = 0
+        self._plan_measured_us = 0  # when the state the last plan was solved from was measured
         self._plan_gen = 0
         self._follower: asyncio.Task[None] | None = None
         self._solver_failures = 0
@@ -597,7 +601,14 @@ class Companion:
         self._observe_disturbance(now_us, rz(yaw) @ x[4:7])
         if cfg.servo.predict_latency and cfg.servo.actuation_delay_s > 0:
             x = step_numpy(x, self._last_u, cfg.desired.height_m, cfg.servo.actuation_delay_s, 2)
-        result, late = await self._solve(x, now_us, self._input_offset(yaw))
+        measured_us = min(feat.capture_time_us, st.velocity_time_us or now_us)
+        if (now_us - measured_us) / 1e6 > cfg.servo.max_state_age_s:
+            # A starved companion (frames or telemetry late) computes nothing for a state this
+            # old: a plan still valid flies on (its follower), else the autopilot holds.
+            self.stats.stale_ticks += 1
+            result, late = None, True
+        else:
+            result, late = await self._solve(x, now_us, self._input_offset(yaw))
         solved_us = self.link.autopilot_time_us()
         if result is not None:
             st_ = self.stats
@@ -612,12 +623,18 @@ class Companion:
             # The plan's input for when this setpoint leaves, not for the tick's start: a late
             # solve returns a budget later, after the follower may have moved on.
             t_us = now_us if solved_us is None else solved_us
-            u = self._plan_input(x, t_us)
+            planned = self._plan_input(t_us)
+            if planned is None:
+                self._hold(t_us)
+                row.update({"status": "hold", "late": 1, "frame": feat.frame_number})
+                return
+            u = planned
         else:
             t_us = now_us
             u = result.u
             self._last_result = result
             self._last_result_us = now_us
+            self._plan_measured_us = measured_us
         sent = self._apply_input(t_us, u, yaw, x[4:7])
         # A velocity target starts from the measured velocity: the autopilot's velocity loop
         # closes on that, not on the NMPC's lag-settled one.
@@ -748,6 +765,9 @@ class Companion:
             st = self.link.state
             if gen != self._plan_gen or self.supervisor.state not in SERVO_STATES:
                 return
+            if not self._plan_valid(t0_us + int(k * delta_us)):
+                self._hold(t0_us + int(k * delta_us))
+                return
             if st.attitude is None or st.velocity_ned is None or self._feature is None:
                 return
             yaw = yaw_of(st.attitude.q)
@@ -826,19 +846,39 @@ class Companion:
             sent, x, yaw, c.output.mode, c.delta_s, c.output.hover_thrust, v_max, error_v, u
         )
 
-    def _plan_input(self, x: np.ndarray, now_us: int) -> np.ndarray:
+    def _plan_valid(self, t_us: int) -> bool:
+        """The last plan may still be flown at ``t_us`` (autopilot us): no more than
+        ``servo.max_open_loop_s`` past the measurement of the state it was solved from."""
+        return t_us - self._plan_measured_us <= self.profile.servo.max_open_loop_s * 1e6
+
+    def _plan_input(self, now_us: int) -> np.ndarray | None:
         """The last plan's input acting now (:func:`plan_step`: the one its follower applied
-        last), else (no plan yet, or used up) a braking hold: the local law K (x - xr) is only
-        safe near xr, and far from it would tilt hard with no regard for the target's
-        visibility."""
+        last); None when there is none valid (no plan yet, used up, or too old for the
+        state: :meth:`_plan_valid`): the caller holds. The local law K (x - xr) is only safe
+        near xr, and an input computed from a state that old (a braking law on a starved
+        host) flew the vehicle in a growing oscillation at the input bounds."""
         last = self._last_result
-        assert self.nmpc is not None
-        if last is not None and last.u_pred is not None:
-            delta_us = self.profile.control.delta_s * 1e6
-            k = plan_step(now_us - self._last_result_us, delta_us, last.u_pred.shape[0])
-            if k is not None:
-                return np.asarray(last.u_pred[k], dtype=float)
-        return brake_input(x, self.nmpc.u_max)
+        if last is None or last.u_pred is None or not self._plan_valid(now_us):
+            return None
+        delta_us = self.profile.control.delta_s * 1e6
+        k = plan_step(now_us - self._last_result_us, delta_us, last.u_pred.shape[0])
+        return None if k is None else np.asarray(last.u_pred[k], dtype=float)
+
+    def _hold(self, t_us: int) -> None:
+        """The servo holds (:meth:`_hold_setpoint`) at ``t_us`` (autopilot us): the plan's
+        follower stops, and the disturbance observer starts afresh from the next input, as
+        the autopilot's own loop, not an input it knows, flies the vehicle meanwhile."""
+        self.stats.holds += 1
+        self._plan_gen += 1
+        if self._follower is not None:
+            self._follower.cancel()
+            self._follower = None
+        self._last_u = np.zeros(4)
+        self._last_sent = np.zeros(4)
+        self._vertical.command(t_us, 0.0)
+        self._sent_us = None
+        self._disturbance.restart()
+        self.link.set_setpoint(self._hold_setpoint())
 
     def _report(self, now_us: int, x: np.ndarray, result: SolveResult) -> None:
         """NAMED_VALUE_FLOAT for the GCS at ``servo.status_rate_hz`` of autopilot time."""

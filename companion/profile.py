@@ -15,7 +15,7 @@ from companion.desired import DesiredConfig
 from companion.estimation.disturbance import DisturbanceConfig
 from companion.estimation.velocity_aid import VelocityAidConfig
 from companion.link.config import LinkConfig, load_link_config
-from companion.schema import ProfileError, build, non_negative, read_document
+from companion.schema import ProfileError, build, non_negative, positive, read_document
 from companion.supervisor.config import SupervisorConfig
 from companion.vision.config import CameraModel, TargetModel, VisionConfig, load_vision_profile
 
@@ -66,6 +66,12 @@ class ServoConfig:
     ``hold_safe_s``: every input sent is one the vehicle may hold this long (s) from the
     velocity it is sent at without leaving the velocity bound (an autopilot holds the last
     setpoint until the next; a starved companion sends it late); 0 = no such clip.
+    ``max_state_age_s``: no new input is computed from a state older than this (s, autopilot
+    time, from the capture of the frame or the velocity estimate's stamp, whichever is
+    older, to the tick); ``max_open_loop_s``: a plan's inputs are flown at most this long (s)
+    past the measurement of the state it was solved from. A starved companion (frames or
+    telemetry late, solves late) flies the plan while it is valid, then holds: a zero
+    velocity the autopilot's own loop keeps (:meth:`companion.daemon.Companion._hold`).
     """
 
     predict_latency: bool = True
@@ -82,6 +88,8 @@ class ServoConfig:
     converged_tolerance: float = field(default=0.02, metadata=non_negative())
     converged_velocity_m_s: float = field(default=0.05, metadata=non_negative())
     hold_safe_s: float = field(default=0.2, metadata=non_negative())
+    max_state_age_s: float = field(default=0.25, metadata=positive())
+    max_open_loop_s: float = field(default=0.5, metadata=positive())
 
 
 @dataclass(frozen=True)

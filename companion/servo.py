@@ -226,19 +226,6 @@ def plan_step(elapsed_us: float, delta_us: float, steps: int) -> int | None:
     return k if k < steps else None
 
 
-BRAKE_TIME_S = 0.5
-
-
-def brake_input(x: np.ndarray, u_max: np.ndarray) -> np.ndarray:
-    """An input that holds: h = -v^v / BRAKE_TIME_S (m/s^2, V) saturated to U, no yaw rate.
-
-    What the loop flies while it has no plan (the first solve still running): the vehicle
-    stays where it is, level, with the target where it was in the image."""
-    u = np.zeros(4)
-    u[:3] = -np.asarray(x[4:7], dtype=float) / BRAKE_TIME_S
-    return np.clip(u, -np.asarray(u_max, dtype=float), np.asarray(u_max, dtype=float))
-
-
 def hold_safe_input(
     h_sent: np.ndarray,
     v_v: np.ndarray,

@@ -223,5 +223,7 @@ servo:
   thrust_lag_s: 0.01
   velocity_window_s: 0.05         # mean of 3 estimates at 50 Hz: the SITL's white noise / 1.7
   late_fraction: 0.5              # a solve slower than this fraction of delta is late
+  max_state_age_s: 0.25           # no new input from a frame or velocity older than this (s)
+  max_open_loop_s: 0.5            # a plan flown at most this long past its state's measurement
   prepare_next_solve: true        # between frames, solve from the plan's next state (warm start)
   status_rate_hz: 2.0

@@ -66,6 +66,12 @@ class DisturbanceObserver:
         self._history: deque[tuple[int, np.ndarray]] = deque()  # (t us, d) of settle_s
         self._h_integral = np.zeros(3)  # m/s: the commanded h integrated since the last tick
 
+    def restart(self) -> None:
+        """Keep the estimate, forget the last tick: the vehicle was flown meanwhile by inputs
+        the observer was not told of (the autopilot's hold)."""
+        self._last = None
+        self._h_integral = np.zeros(3)
+
     @property
     def estimate(self) -> np.ndarray:
         """(3,) m/s^2, NED (zero when disabled)."""

@@ -11,7 +11,6 @@ import pytest
 
 from companion.servo import (
     VerticalLag,
-    brake_input,
     bridge_features,
     displacement_ned,
     horizontal_jerk_v,
@@ -205,14 +204,6 @@ def test_vertical_lag_starts_each_command_after_the_pure_delay():
     assert lag.at(64_000) == pytest.approx(-1.0 + (at_62 + 1.0) * math.exp(-2 / 20))
     assert lag.at(75_000) == pytest.approx(1.0 + (at_65 - 1.0) * math.exp(-10 / 20))
     assert lag.at(1_000_000) == pytest.approx(1.0)
-
-
-def test_the_brake_input_opposes_the_velocity_within_u():
-    u_max = np.array([2.0, 2.0, 2.0, 0.3])
-    x = np.array([0.9, -0.1, 1.9, 0.07, 0.2, -0.1, 3.0])
-    u = brake_input(x, u_max)
-    np.testing.assert_allclose(u, [-0.4, 0.2, -2.0, 0.0])
-    assert np.all(brake_input(np.zeros(7), u_max) == 0.0)
 
 
 def test_the_plan_input_acting_is_the_one_whose_slot_has_begun():
