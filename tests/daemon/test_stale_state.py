@@ -1,0 +1,72 @@
+"""A starved companion computes no input from an old state: it flies the plan while it is
+valid, then holds (servo.max_state_age_s, servo.max_open_loop_s)."""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion.daemon import Companion
+from companion.link.setpoints import AttitudeSetpoint, VelocitySetpoint
+from companion.link.state import AttitudeSample
+from companion.profile import load_profile
+from companion.vision.pipeline import FeatureResult
+
+ROOT = Path(__file__).resolve().parents[2]
+T0 = 50_000_000  # autopilot us
+
+
+@pytest.fixture(scope="module")
+def companion() -> Companion:
+    p = load_profile(ROOT / "config" / "sitl.yaml")
+    servo = dataclasses.replace(
+        p.servo, predict_latency=False, prepare_next_solve=False, status_rate_hz=0.0
+    )
+    c = Companion(dataclasses.replace(p, servo=servo))
+    c.nmpc = c._build_nmpc()
+    return c
+
+
+class Vehicle:
+    """The companion's view at autopilot time ``now``: a hover 0.3 m off the target, a frame
+    ``frame_age_s`` and a velocity estimate ``velocity_age_s`` old; what it sends."""
+
+    def __init__(self, c: Companion) -> None:
+        self.c, self.now, self.sent = c, T0, []
+        c.link.set_setpoint = lambda sp, immediate=True: self.sent.append(sp)
+        c.link.autopilot_time_us = lambda local_s=None: self.now
+
+    def tick(self, now_us: int, frame_age_s: float, velocity_age_s: float = 0.02):
+        self.now = now_us
+        st = self.c.link.state
+        st.attitude = AttitudeSample(now_us - 10_000, (1.0, 0.0, 0.0, 0.0))
+        st.velocity_ned, st.velocity_time_us = (0.0, 0.0, 0.0), now_us - int(velocity_age_s * 1e6)
+        s = np.array([0.3, 0.0, 1.0, 0.0])
+        self.c._feature = FeatureResult(s, now_us - int(frame_age_s * 1e6), now_us // 100_000)
+        asyncio.run(self.c._servo(now_us, {}))
+        return self.sent[-1]
+
+
+def test_a_fresh_state_is_solved_and_a_stale_one_flies_the_plan_then_holds(companion) -> None:
+    c = companion
+    v = Vehicle(c)
+    solves = c.stats.solves
+    assert isinstance(v.tick(T0, 0.05), AttitudeSetpoint)  # solved: the SITL profile's output
+    assert c.stats.solves == solves + 1 and c.stats.holds == 0
+    # 0.1 s on, the frame is 0.3 s old: no solve, the plan (0.15 s past its state) flies on.
+    assert isinstance(v.tick(T0 + 100_000, 0.3), AttitudeSetpoint)
+    assert c.stats.solves == solves + 1 and c.stats.stale_ticks == 1 and c.stats.holds == 0
+    # 0.5 s on, the plan is 0.55 s past its state's measurement: hold, on the truth.
+    hold = v.tick(T0 + 500_000, 0.7)
+    assert isinstance(hold, VelocitySetpoint) and c.stats.holds == 1
+    np.testing.assert_allclose(hold.v_ned, c._aid.error)
+    # A stale velocity estimate counts as a stale state too, and with no valid plan: hold.
+    assert isinstance(v.tick(T0 + 600_000, 0.05, velocity_age_s=0.4), VelocitySetpoint)
+    assert c.stats.solves == solves + 1 and c.stats.holds == 2
+    # Fresh again: solved again.
+    assert isinstance(v.tick(T0 + 700_000, 0.05), AttitudeSetpoint)
+    assert c.stats.solves == solves + 2
