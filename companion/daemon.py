@@ -29,7 +29,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from companion.control import design as design_file
 from companion.control.model import step_numpy
 from companion.control.nmpc import RobustNMPC, SolveResult
-from companion.control.setpoints import rz, thrust_per_mass
+from companion.control.setpoints import rz, thrust_per_mass, velocity_move
 from companion.desired import desired_features
 from companion.estimation.disturbance import DisturbanceObserver
 from companion.estimation.velocity_aid import VelocityAid
@@ -829,7 +829,17 @@ class Companion:
         self._last_sent = sent
         self._vertical.command(t_us, float(sent[2]))
         self._integrate_sent(t_us)
-        self._sent_h_ned = rz(yaw) @ sent[:3]
+        c = self.profile.control
+        h_obs = sent[:3]
+        if c.output.mode == "velocity" and v_v is not None:
+            # A velocity target moves by the NMPC's u (within the bound) and the autopilot's
+            # velocity loop, its integrator included, makes that move whatever the wind: what
+            # the vehicle does besides is that loop's shortfall. Against the feed-forward sent
+            # (u less the estimate) every estimate is a fixed point, and it wound up (PX4 SIH:
+            # 1 m/s^2 vertical over 30 s at the image's corner).
+            v_max = np.asarray(c.bounds.v_max, dtype=float)
+            h_obs = velocity_move(self._last_u[:3], float(u[3]), v_v, c.delta_s, v_max)
+        self._sent_h_ned = rz(yaw) @ h_obs
         return sent
 
     def _setpoint(self, u: np.ndarray, sent: np.ndarray, x: np.ndarray, yaw: float) -> Setpoint:

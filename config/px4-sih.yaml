@@ -64,9 +64,9 @@ control:                        # the paper's experiment tuning (docs/model.md s
   weights:
     q_diag: [200, 200, 200, 2, 10, 10, 10]
     r_diag: [1, 1, 1, 1]
-  bounds:                       # xmax = (2, 2, 5, 3.14, 0.5, 0.5, 0.5), umax = (0.06, 2, 2, 2)
+  bounds:                       # the paper's xmax = (2, 2, 5, 3.14, 0.5, 0.5, 0.5), umax = (0.06, 2, 2, 2)
     s_max: [2.0, 2.0, 5.0, 3.14]
-    v_max: [0.5, 0.5, 0.5]
+    v_max: [0.45, 0.45, 0.45]   # 0.05 below 0.5: PX4's velocity loop overshoots a target by 0.01-0.04
     h_max: [2.0, 2.0, 2.0]
     yaw_rate_max: 0.06
   terminal:
@@ -79,7 +79,8 @@ control:                        # the paper's experiment tuning (docs/model.md s
     jit: true                   # needs gcc on the companion computer; else interpreted
   visibility:
     enabled: true               # keep the target in the real image (camera:, target: above)
-    margin_px: 60               # full-resolution px (15 of the stream), as the SITL profile
+    margin_px: 120              # full-resolution px (30 of the stream): PX4's tilt strays 0.05 rad
+                                # (25 px) from what the NMPC planned; 60 let the discs touch the border
     level_margin_px: 150
   design:
     kappa_fraction: 0.1

@@ -117,19 +117,35 @@ def velocity_target(
     bound the NMPC planned to.
     """
     h = np.asarray(h, dtype=float)
-    v = np.asarray(v_v, dtype=float)
-    f_v = np.array([psidot * v[1] + h[0], -psidot * v[0] + h[1], h[2]])
-    v_d = v + f_v * delta
+    v_d, clipped = _velocity_goal(h, psidot, v_v, delta, v_max)
     ff = h.copy() if h_ff is None else np.asarray(h_ff, dtype=float).copy()
-    if v_max is not None:
-        lim = np.asarray(v_max, dtype=float)
-        clipped = np.abs(v_d) > lim
-        v_d = np.clip(v_d, -lim, lim)
-        ff[clipped & (np.sign(ff) == np.sign(v_d))] = 0.0
+    ff[clipped & (np.sign(ff) == np.sign(v_d))] = 0.0
     if v_error_v is not None:
         v_d = v_d + np.asarray(v_error_v, dtype=float)
     R = rz(psi)
     return VelocityTarget(v_ned=R @ v_d, accel_ned=R @ ff, yaw_rate=float(psidot))
+
+
+def _velocity_goal(
+    h: np.ndarray, psidot: float, v_v: np.ndarray, delta: float, v_max: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray]:
+    """``v^v + f_v delta`` (m/s, V) clipped per axis to ``+-v_max``, and which axes were."""
+    v = np.asarray(v_v, dtype=float)
+    f_v = np.array([psidot * v[1] + h[0], -psidot * v[0] + h[1], h[2]])
+    v_d = v + f_v * delta
+    if v_max is None:
+        return v_d, np.zeros(3, dtype=bool)
+    lim = np.asarray(v_max, dtype=float)
+    return np.clip(v_d, -lim, lim), np.abs(v_d) > lim
+
+
+def velocity_move(
+    h: np.ndarray, psidot: float, v_v: np.ndarray, delta: float, v_max: np.ndarray | None = None
+) -> np.ndarray:
+    """(3,) m/s^2, V: the acceleration a velocity target of :func:`velocity_target` asks of the
+    autopilot's velocity loop, ``(v_d - v^v) / delta`` with the bound's clip."""
+    v_d, _ = _velocity_goal(np.asarray(h, dtype=float), psidot, v_v, delta, v_max)
+    return (v_d - np.asarray(v_v, dtype=float)) / delta
 
 
 # ------------------------------------------------------------------ inverses (for tests, logs)

@@ -14,7 +14,9 @@ a first-order low pass of ``W' - h`` with time constant ``tau`` (s), bounded per
 each engagement. The servo sends ``h - d`` for the NMPC's ``h``, so that the vehicle moves as
 the NMPC's model says (offset-free: at rest on the reference the NMPC asks h = 0 and the
 vehicle gets -d), and the robust tightening's disturbance bound then bounds the estimate's
-error, not the wind.
+error, not the wind. In velocity output the autopilot's own velocity loop takes the wind out
+(its integrator), and what the servo feeds the observer is the move its velocity target asks
+for: the estimate is then that loop's shortfall, which the feed-forward makes up.
 
 Frames: NED (the disturbance of a steady wind is constant there, not in V), m/s and m/s^2;
 times us of the autopilot's clock.

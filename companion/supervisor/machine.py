@@ -409,9 +409,7 @@ class Supervisor:
                 self._converged_since_us = t
             if (t - self._converged_since_us) / 1e6 >= cfg.converged_dwell_s:
                 if self.state != State.CONVERGED:
-                    self._go(
-                        t, State.CONVERGED, f"inside the terminal set for {cfg.converged_dwell_s} s"
-                    )
+                    self._go(t, State.CONVERGED, f"at the pose for {cfg.converged_dwell_s} s")
                 if cfg.on_converged != "continue":
                     action = Action.LAND if cfg.on_converged == "land" else Action.HAND_BACK
                     self._final_done = False

@@ -71,3 +71,12 @@ def test_velocity_target_round_trip(h1, h2, h3, psidot, psi, vx, vy, vz) -> None
     f_v = np.array([psidot * vy + h1, -psidot * vx + h2, h3])
     np.testing.assert_allclose(v_d, v + 0.1 * f_v, atol=1e-12)
     assert tgt.yaw_rate == psidot
+
+
+def test_velocity_move_is_the_targets_change_within_the_bound() -> None:
+    v = np.array([0.1, 0.45, -0.2])
+    h = np.array([1.0, 1.0, -0.5])
+    move = sp.velocity_move(h, 0.0, v, 0.1, np.array([0.5, 0.5, 0.5]))
+    # x and z move by h; y reaches the bound 0.5 after 0.05 of its 0.1 m/s.
+    np.testing.assert_allclose(move, [1.0, 0.5, -0.5])
+    np.testing.assert_allclose(sp.velocity_move(h, 0.0, v, 0.1), h)
