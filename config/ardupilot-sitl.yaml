@@ -1,7 +1,7 @@
 # ArduCopter SITL (its built-in physics), flown by scripts/fly_real.py: the companion
 # connects on SERIAL0 (TCP 5760), arms in GUIDED once the EKF uses GPS (about 42 s after boot),
 # takes off and servoes; the camera is `sitl camera` following SIM_STATE on SERIAL1. The
-# control section is the SITL profile's (the same design file).
+# control section is the SITL profile's but for its vertical velocity bound (its own design file).
 
 camera: &camera
   focal_length_m: 2.8e-3        # lambda
@@ -55,7 +55,7 @@ vision:                        # pixel sizes below are in streamed (binned) pixe
 
 # ---------------------------------------------------------------- control (robust NMPC)
 control:
-  design_file: design/sitl.json   # written by `companion design --profile config/sitl.yaml`
+  design_file: design/ardupilot-sitl.json   # companion design --profile config/ardupilot-sitl.yaml --out config/design/ardupilot-sitl.json
   horizon_s: 0.4                  # T
   delta_s: 0.1                    # sampling interval delta
   substeps: 2                     # RK4 sub-steps per interval in the prediction
@@ -69,7 +69,9 @@ control:
     # acceleration is instant; the flight is judged against 0.5 in the truth log. Vertically
     # 0.07: braking a 2 m/s^2 descent through the thrust's ~0.02 s lag overshoots by 0.04 m/s,
     # and with 0.45 one flight of 218 crossed 0.5 by 0.005 (campaign, seed 1).
-    v_max: [0.45, 0.45, 0.43]
+    # ArduCopter SITL, vertically: its velocity loop overshot the 0.43 of the SITL profile by
+    # 0.08-0.11 m/s (4 of 4 flights, 1 s into the servo's first descent).
+    v_max: [0.45, 0.45, 0.35]
     h_max: [2.0, 2.0, 2.0]
     yaw_rate_max: 0.3
   terminal:

@@ -125,8 +125,8 @@ def _centre_sticks_when_flying(truth: Path, stop: threading.Event) -> None:
                 try:
                     cols = read_truth_log(truth)
                     centred = bool(cols["z"]) and min(cols["z"]) < -1.0
-                except (ValueError, KeyError, IndexError):
-                    pass
+                except (StopIteration, ValueError, KeyError, IndexError):
+                    pass  # not written yet (no header), or a row being written
             pwm = ra.RC_CENTRE if centred else (1500, 1500, 1000, 1500, 1000, 1000, 1000, 1000)
             ra.send_rc(sock, pwm)
 

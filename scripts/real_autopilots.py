@@ -74,8 +74,14 @@ def arducopter(binary: Path, workdir: Path, defaults: Path | None = None) -> Aut
         defaults = binary.resolve().parents[3] / "Tools/autotest/default_params/copter.parm"
     if not defaults.is_file():
         raise FileNotFoundError(f"no ArduCopter defaults file {defaults} (give --defaults)")
+    # The harness's RC (centred sticks, RC_PORT) must not be a mode switch: copter.parm's
+    # FLTMODE1 is CIRCLE, which channel 5 at 1000 us selected as soon as RC arrived, and the
+    # companion's arm in GUIDED was then refused.
+    workdir.mkdir(parents=True, exist_ok=True)
+    harness = workdir / "harness.parm"
+    harness.write_text("FLTMODE_CH 0\n")
     cmd = (
-        str(binary), "--model", "+", "--speedup", "1", "--defaults", str(defaults),
+        str(binary), "--model", "+", "--speedup", "1", "--defaults", f"{defaults},{harness}",
         "--home", ARDUPILOT_HOME, "-I0",
         "--serial1", "udpclient:127.0.0.1:14551", "--serial2", "udpclient:127.0.0.1:14552",
     )  # fmt: skip

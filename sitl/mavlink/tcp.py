@@ -185,32 +185,10 @@ class TcpServerLink:
                         self.counters.by_reason.get("link cut", 0) + 1
                     )
                     continue
-                out.extend(self._parse(client, data))
+                out.extend(self.counters.parse(client.rx, data))
             if client in self._clients:
                 self._flush(client)
         return out
-
-    def _parse(self, client: _Client, data: bytes) -> list[mavlink.MAVLink_message]:
-        try:
-            msgs = client.rx.parse_buffer(data) or []
-        except Exception as exc:  # pymavlink can raise on pathological input
-            self._count_bad(f"parser: {type(exc).__name__}")
-            return []
-        good = []
-        for msg in msgs:
-            if msg.get_type() == "BAD_DATA":
-                reason = str(getattr(msg, "reason", "bad data"))
-                if "signature" in reason.lower():
-                    self.counters.bad_signature += 1
-                self._count_bad(reason.split(" in msgID")[0][:40])
-                continue
-            self.counters.messages += 1
-            good.append(msg)
-        return good
-
-    def _count_bad(self, reason: str) -> None:
-        self.counters.bad_data += 1
-        self.counters.by_reason[reason] = self.counters.by_reason.get(reason, 0) + 1
 
     def close(self) -> None:
         for client in list(self._clients):

@@ -12,6 +12,7 @@ import errno
 import socket
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -47,6 +48,30 @@ class LinkCounters:
     bad_signature: int = 0
     send_errors: int = 0
     by_reason: dict[str, int] = field(default_factory=dict)
+
+    def refused(self, reason: str) -> None:
+        """One message (or what the parser could not frame) refused for ``reason``."""
+        self.bad_data += 1
+        self.by_reason[reason] = self.by_reason.get(reason, 0) + 1
+
+    def parse(self, rx: Any, data: bytes) -> list[mavlink.MAVLink_message]:
+        """The good messages of ``data`` through the parser ``rx``; the rest counted."""
+        try:
+            msgs = rx.parse_buffer(data) or []
+        except Exception as exc:  # pymavlink can raise on pathological input
+            self.refused(f"parser: {type(exc).__name__}")
+            return []
+        good = []
+        for msg in msgs:
+            if msg.get_type() == "BAD_DATA":
+                reason = str(getattr(msg, "reason", "bad data"))
+                if "signature" in reason.lower():
+                    self.bad_signature += 1
+                self.refused(reason.split(" in msgID")[0][:40])
+                continue
+            self.messages += 1
+            good.append(msg)
+        return good
 
 
 class UdpLink:
@@ -147,25 +172,8 @@ class UdpLink:
             rx.buf = bytearray()
             rx.buf_index = 0
             rx.expected_length = mavlink.HEADER_LEN_V1 + 2
-            try:
-                msgs = rx.parse_buffer(data) or []
-            except Exception as exc:  # pymavlink can raise on pathological input
-                self._count_bad(f"parser: {type(exc).__name__}")
-                continue
-            for msg in msgs:
-                if msg.get_type() == "BAD_DATA":
-                    reason = str(getattr(msg, "reason", "bad data"))
-                    if "signature" in reason.lower():
-                        self.counters.bad_signature += 1
-                    self._count_bad(reason.split(" in msgID")[0][:40])
-                    continue
-                self.counters.messages += 1
-                out.append(msg)
+            out.extend(self.counters.parse(rx, data))
         return out
-
-    def _count_bad(self, reason: str) -> None:
-        self.counters.bad_data += 1
-        self.counters.by_reason[reason] = self.counters.by_reason.get(reason, 0) + 1
 
     def close(self) -> None:
         self._sock.close()

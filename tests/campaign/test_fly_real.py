@@ -48,5 +48,11 @@ def test_the_autopilots_command_lines(tmp_path: Path) -> None:
     assert px4.cmd[-1] == str((build / "etc").resolve()) and px4.source == "px4_sih"
     with pytest.raises(FileNotFoundError):
         ra.arducopter(tmp_path / "ardupilot" / "build" / "sitl" / "bin" / "arducopter", tmp_path)
+    parm = tmp_path / "copter.parm"
+    parm.write_text("FLTMODE1 7\n")
+    copter = ra.arducopter(tmp_path / "arducopter", tmp_path / "wd", parm)
+    defaults = copter.cmd[copter.cmd.index("--defaults") + 1].split(",")
+    # The harness's RC must not switch modes (FLTMODE1 is CIRCLE in ArduPilot's copter.parm).
+    assert defaults[0] == str(parm) and Path(defaults[1]).read_text() == "FLTMODE_CH 0\n"
     cmd = ra.follower_cmd(px4, PROFILE, tmp_path / "truth.csv", (-1.5, 0.25))
     assert "--target-ned=-1.5000,0.2500" in cmd  # a negative north offset is not an option
