@@ -44,6 +44,10 @@ class DisturbanceConfig:
     further apart than this (s) are not differenced (the estimate holds); ``settle_s``,
     ``settle_m_s2``: the estimate is settled when it moved less than ``settle_m_s2`` (m/s^2,
     any axis) over the last ``settle_s`` (s): a vehicle is not converged before.
+    ``max_rate_m_s3``: the fastest the estimate moves (m/s^2 per s, each axis): wind and a
+    wrong hover thrust change slowly, while what moves W' - h faster (the inner loops'
+    transients under a bang-bang input, an autopilot estimate's transients after an
+    acceleration) is not a disturbance, and learnt as one it is fed back through h - d.
     """
 
     enabled: bool = True
@@ -52,6 +56,7 @@ class DisturbanceConfig:
     gap_s: float = field(default=0.3, metadata=positive())
     settle_s: float = field(default=1.0, metadata=positive())
     settle_m_s2: float = field(default=0.05, metadata=positive())
+    max_rate_m_s3: float = field(default=0.3, metadata=positive())
 
 
 class DisturbanceObserver:
@@ -99,7 +104,10 @@ class DisturbanceObserver:
         measured = (w - last[1] - h_integral) / dt_s
         a = 1.0 - math.exp(-dt_s / self.cfg.tau_s)
         lim = self.cfg.max_m_s2
-        self._d = np.clip(self._d + a * (measured - self._d), -lim, lim)
+        step = np.clip(
+            a * (measured - self._d), -self.cfg.max_rate_m_s3 * dt_s, self.cfg.max_rate_m_s3 * dt_s
+        )
+        self._d = np.clip(self._d + step, -lim, lim)
         self._history.append((t_us, self._d))
         while t_us - self._history[0][0] > self.cfg.settle_s * 1e6:
             self._history.popleft()

@@ -48,3 +48,16 @@ def test_ticks_across_a_gap_are_not_differenced() -> None:
     obs.update(1_000_000, np.array([5.0, 0.0, 0.0]))  # 1 s later: a pause, not a disturbance
     assert np.all(obs.estimate == 0.0)
     assert not obs.settled  # not a second of estimates yet
+
+
+def test_a_transient_moves_the_estimate_no_faster_than_its_rate_bound() -> None:
+    # Half a second of W' - h = 2 m/s^2 (an inner loop lagging a bang-bang input): the low
+    # pass alone would learn 0.45 m/s^2 of it and feed it back; the rate bound keeps 0.15.
+    for rate, most in ((0.3, 0.15 + 1e-9), (100.0, 0.5)):
+        obs = DisturbanceObserver(DisturbanceConfig(tau_s=2.0, max_rate_m_s3=rate))
+        w = np.zeros(3)
+        for k in range(6):
+            obs.update(k * 100_000, w)
+            obs.commanded(np.zeros(3), 0.1)
+            w = w + np.array([2.0, 0.0, 0.0]) * 0.1
+        assert obs.estimate[0] <= most and (rate < 1 or obs.estimate[0] > 0.4)
