@@ -1,8 +1,9 @@
 # PX4 SITL with its SIH quadrotor (no Gazebo), flown by scripts/fly_real.py: the companion
 # arms, takes off and servoes; the camera is `sitl camera` following SIH's ground truth (its
-# display link, HIL_STATE_QUATERNION on UDP 19410). The control section is the SITL profile's
-# (the same design file); what differs is what PX4 does: its lags (`companion calibrate-lag`
-# on PX4 SIH), its hover thrust, its estimator (velocity taken from the image), its streams.
+# display link, HIL_STATE_QUATERNION on UDP 19410). The control section is the paper's
+# experiment tuning with its own design file, a velocity bound and an image margin that leave
+# room for PX4's tracking; the rest is what PX4 does: its lags (`companion calibrate-lag` on
+# PX4 SIH), its hover thrust, its estimator (velocity error taken from the image), its streams.
 
 camera: &camera
   focal_length_m: 2.8e-3        # lambda
