@@ -880,9 +880,9 @@ class Companion:
         the autopilot's own loop, not an input it knows, flies the vehicle meanwhile."""
         self.stats.holds += 1
         self._plan_gen += 1
-        if self._follower is not None:
+        if self._follower is not None and self._follower is not asyncio.current_task():
             self._follower.cancel()
-            self._follower = None
+        self._follower = None
         self._last_u = np.zeros(4)
         self._last_sent = np.zeros(4)
         self._vertical.command(t_us, 0.0)
