@@ -38,8 +38,8 @@ from companion.link.config import with_instance
 from companion.link.errors import CommandRejectedError, LinkError, ProfileMismatchError
 from companion.link.factory import make_link
 from companion.link.interface import SentSetpoint
-from companion.link.modes import FlightMode
-from companion.link.setpoints import Setpoint, climb_velocity, hold_velocity
+from companion.link.modes import FlightMode, arducopter
+from companion.link.setpoints import Setpoint, climb_velocity, hold_attitude, hold_velocity
 from companion.profile import Profile
 from companion.rotations import roll_pitch_of, yaw_of
 from companion.servo import (
@@ -875,9 +875,10 @@ class Companion:
         return None if k is None else np.asarray(last.u_pred[k], dtype=float)
 
     def _hold(self, t_us: int) -> None:
-        """The servo holds (:meth:`_hold_setpoint`) at ``t_us`` (autopilot us): the plan's
-        follower stops, and the disturbance observer starts afresh from the next input, as
-        the autopilot's own loop, not an input it knows, flies the vehicle meanwhile."""
+        """The servo holds at ``t_us`` (autopilot us): :meth:`_hold_setpoint`, or level on
+        ArduCopter in attitude output. The plan's follower stops, and the disturbance observer
+        starts afresh from the next input: meanwhile the autopilot's own loop, not an input
+        the observer knows, flies the vehicle."""
         self.stats.holds += 1
         self._plan_gen += 1
         if self._follower is not None and self._follower is not asyncio.current_task():
@@ -888,7 +889,16 @@ class Companion:
         self._vertical.command(t_us, 0.0)
         self._sent_us = None
         self._disturbance.restart()
-        self.link.set_setpoint(self._hold_setpoint())
+        att = self.link.state.attitude
+        copter = arducopter(self.link.modes) is not None
+        if copter and self.profile.control.output.mode == "attitude" and att is not None:
+            # ArduCopter flies attitude and velocity targets in two modes (GUIDED_NOGPS,
+            # GUIDED): a mode switch per starved tick would add its own delays. Level keeps
+            # the velocity, which the inputs sent kept inside its bound (hold_safe_s).
+            hover = self.profile.control.output.hover_thrust
+            self.link.set_setpoint(hold_attitude(yaw_of(att.q), hover))
+        else:
+            self.link.set_setpoint(self._hold_setpoint())
 
     def _report(self, now_us: int, x: np.ndarray, result: SolveResult) -> None:
         """NAMED_VALUE_FLOAT for the GCS at ``servo.status_rate_hz`` of autopilot time."""

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from companion.daemon import Companion
+from companion.link.modes import modes_for
 from companion.link.setpoints import AttitudeSetpoint, VelocitySetpoint
 from companion.link.state import AttitudeSample
 from companion.profile import load_profile
@@ -70,3 +71,21 @@ def test_a_fresh_state_is_solved_and_a_stale_one_flies_the_plan_then_holds(compa
     # Fresh again: solved again.
     assert isinstance(v.tick(T0 + 700_000, 0.05), AttitudeSetpoint)
     assert c.stats.solves == solves + 2
+
+
+def test_on_arducopter_in_attitude_output_the_hold_is_level(companion) -> None:
+    """ArduCopter flies velocity targets in GUIDED and attitude ones in GUIDED_NOGPS: a hold
+    per starved tick stays an attitude target (level, hover thrust), no mode switch."""
+    c = companion
+    modes = c.link.modes
+    c.link.modes = modes_for("arducopter")
+    try:
+        v = Vehicle(c)
+        holds = c.stats.holds
+        hold = v.tick(T0 + 5_000_000, 0.7)
+    finally:
+        c.link.modes = modes
+    assert c.stats.holds == holds + 1
+    assert isinstance(hold, AttitudeSetpoint)
+    np.testing.assert_allclose(hold.q, (1.0, 0.0, 0.0, 0.0), atol=1e-12)
+    assert hold.thrust == c.profile.control.output.hover_thrust
