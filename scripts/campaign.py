@@ -522,6 +522,11 @@ def judge_flight(res: Any, draw: FlightDraw, record: dict[str, Any], lim: DrawLi
         out["outcome"] = "error"
         return out
     hi = end or float(truth["t"][-1])
+    offboard = truth["t"][truth["custom_mode"] == OFFBOARD_MODE]
+    if len(offboard) and offboard[-1] >= start:
+        # Out of OFFBOARD for good (a hand-back the autopilot took, or its failsafe): from
+        # there the autopilot's hold flies the vehicle (a LOITER on its drifting estimate).
+        hi = min(hi, float(offboard[-1]))
     # Every run's states as one step function of sim time; a killed run is "dead" after it.
     steps: list[tuple[float, str]] = []
     for rows in logs:

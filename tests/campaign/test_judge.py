@@ -128,3 +128,28 @@ def test_a_bound_the_failsafe_left_crossed_counts_only_if_crossed_further() -> N
     np.testing.assert_array_equal(out[:, 1], margins[:, 1])
     # A stretch that starts inside is judged as it is.
     np.testing.assert_array_equal(excuse_the_return(margins[3:], np.array([0])), margins[3:])
+
+
+def test_after_the_hand_back_the_autopilots_hold_is_not_judged(tmp_path: Path) -> None:
+    # Servoing 1-5 s, the target lost, the hand-back's LOITER from 6 s; on its drifting
+    # estimate the target leaves the image at 7 s, before the companion logs done at 9 s.
+    lim = limits_from_profile(PROFILE)
+    draw = draw_flight(1, 0, lim, load_config(PROFILE, []).camera)
+    draw = dataclasses.replace(draw, above_w_bar=False, faults=())
+    out = tmp_path / "abort"
+    truth = []
+    for i in range(10, 100):
+        t = round(0.1 * i, 2)
+        mode = OFFBOARD_MODE if t < 6.0 else HOLD_MODE
+        seen = 0 if t >= 7.0 else 1
+        truth.append([t, 0.0, 0.0, -2.0, 0.0, 0.0, 0.0, 0.0, mode, seen, 50.0 * seen - 10.0])
+    _write(out / "truth.csv", TRUTH_COLUMNS, truth)
+    cols = ["t", "state", "u1", "u2", "u3", "u4", "solve_ms"]
+    states = ["servoing"] * 40 + ["target_lost"] * 10 + ["aborting"] * 30
+    rows = [[1.0 + 0.1 * k, st, 0, 0, 0, 0, 1.0] for k, st in enumerate(states)]
+    _write(out / "flight.csv", cols, rows)
+    transitions = [{"t": 1.0, "to": "servoing"}, {"t": 5.0, "to": "target_lost"}]
+    transitions += [{"t": 5.9, "to": "aborting"}, {"t": 9.0, "to": "done"}]
+    res = FlightResult(out, 0, False, {"transitions": transitions}, None, None, [])
+    result = judge_flight(res, draw, {"injected": []}, lim)
+    assert result["target_always_in_view"] and not result["violation"]
