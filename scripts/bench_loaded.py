@@ -1,17 +1,19 @@
 """The companion starved of CPU: a campaign per load setting, violations on the truth.
 
     PYTHONPATH=. .venv/bin/python scripts/bench_loaded.py [--flights 40] [--seed 3] [--jobs 2]
-        [--settings none,hog1,hog2,quota50,quota30] [--out logs/loaded]
+        [--settings none,hog1,hog2,quota50,quota30] [--out logs/loaded] [--rejudge]
 
 A companion computer is never idle (camera drivers, logging, other processes), and a
 Raspberry-Pi-class CPU is several times slower than a desktop's. Each setting flies the same
 seeded campaign (``scripts/campaign.py``): ``none`` as it is; ``hogN`` with N busy processes
 beside the flights (on 2 cores: 1 or 2 of them taken); ``quotaP`` with each companion in a
 CPU quota of P % of one CPU (a cgroup: root). The table gives per setting the flights, those
-that crossed a bound on the truth within w_bar (violations), the late solves and the ticks
-that found the solver still busy (summed over the flights), the frames' age at the tick
-(p95) and the frame-to-setpoint latency (p99 of the flights' p99s). The last line is one
-JSON object: ``violations_loaded`` (over every setting but ``none``), and per setting.
+that crossed a bound on the truth within w_bar (violations), the late solves, the ticks that
+found the solver still busy, the ticks whose state was too old to solve on and the holds
+(summed over the flights), the frames' age at the tick (p95) and the frame-to-setpoint
+latency (p99 of the flights' p99s). The last line is one JSON object:
+``violations_loaded`` (over every setting but ``none``), and per setting. ``--rejudge``
+judges the flights already in ``--out`` again, flying none.
 """
 
 from __future__ import annotations
@@ -38,14 +40,17 @@ SETTINGS = {
 
 
 def _flight_figures(fdir: Path) -> dict[str, Any]:
-    """Late solves, busy ticks, latency p99 and the frame ages of one flight's companion runs."""
-    late = busy = 0
+    """Late solves, busy ticks, stale ticks, holds, latency p99 and the frame ages of one
+    flight's companion runs."""
+    late = busy = stale = holds = 0
     latency: list[float] = []
     ages: list[float] = []
     for summary in fdir.rglob("companion_summary.json"):
         doc = json.loads(summary.read_text())
         late += int(doc.get("late_solves", 0))
         busy += int(doc.get("busy_ticks", 0))
+        stale += int(doc.get("stale_ticks", 0))
+        holds += int(doc.get("holds", 0))
         if math.isfinite(doc.get("latency_ms_p99", math.nan)):
             latency.append(doc["latency_ms_p99"])
     for log in fdir.rglob("flight.csv"):
@@ -55,7 +60,14 @@ def _flight_figures(fdir: Path) -> dict[str, Any]:
                     age = float(row["feature_age_s"])
                     if math.isfinite(age):
                         ages.append(age)
-    return {"late": late, "busy": busy, "latency_p99": latency, "ages": ages}
+    return {
+        "late": late,
+        "busy": busy,
+        "stale": stale,
+        "holds": holds,
+        "latency_p99": latency,
+        "ages": ages,
+    }
 
 
 def run_setting(name: str, args: argparse.Namespace) -> dict[str, Any]:
@@ -63,20 +75,20 @@ def run_setting(name: str, args: argparse.Namespace) -> dict[str, Any]:
     cmd = [
         sys.executable, str(ROOT / "scripts" / "campaign.py"), "--flights", str(args.flights),
         "--seed", str(args.seed), "--jobs", str(args.jobs), "--out", str(out),
-        *SETTINGS[name],
+        *(["--rejudge"] if args.rejudge else SETTINGS[name]),
     ]  # fmt: skip
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, check=False)
     lines = proc.stdout.strip().splitlines()
     if not lines or not lines[-1].startswith("{"):
         raise RuntimeError(f"campaign ({name}) printed no summary:\n{proc.stderr[-2000:]}")
     summary = json.loads(lines[-1])
-    late = busy = 0
+    counts = dict.fromkeys(("late", "busy", "stale", "holds"), 0)
     ages: list[float] = []
     latency: list[float] = []
     for fdir in sorted(out.glob("flight[0-9]*")):
         fig = _flight_figures(fdir)
-        late += fig["late"]
-        busy += fig["busy"]
+        for key in counts:
+            counts[key] += fig[key]
         ages += fig["ages"]
         latency += fig["latency_p99"]
     return {
@@ -86,8 +98,10 @@ def run_setting(name: str, args: argparse.Namespace) -> dict[str, Any]:
         "violations": summary["violations"],
         "passed": summary["passed"],
         "hangs": summary["hangs"],
-        "late_solves": late,
-        "busy_ticks": busy,
+        "late_solves": counts["late"],
+        "busy_ticks": counts["busy"],
+        "stale_ticks": counts["stale"],
+        "holds": counts["holds"],
         "frame_age_p95_s": round(float(np.percentile(ages, 95)), 3) if ages else None,
         "latency_p99_ms": round(float(np.percentile(latency, 99)), 1) if latency else None,
     }
@@ -100,6 +114,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--jobs", type=int, default=2)
     p.add_argument("--settings", default=",".join(SETTINGS))
     p.add_argument("--out", type=Path, default=ROOT / "logs" / "loaded")
+    p.add_argument("--rejudge", action="store_true", help="judge the flights in --out again")
     args = p.parse_args(argv)
     names = [s.strip() for s in args.settings.split(",") if s.strip()]
     unknown = [n for n in names if n not in SETTINGS]
@@ -112,9 +127,9 @@ def main(argv: list[str] | None = None) -> int:
         r = rows[-1]
         print(f"{name}: {r['violations']} violations of {r['flights']}", flush=True)
     head = ("setting", "flights", "violations", "passed", "hangs", "late solves", "busy ticks",
-            "frame age p95 s", "latency p99 ms")  # fmt: skip
+            "stale ticks", "holds", "frame age p95 s", "latency p99 ms")  # fmt: skip
     keys = ("setting", "flights", "violations", "passed", "hangs", "late_solves", "busy_ticks",
-            "frame_age_p95_s", "latency_p99_ms")  # fmt: skip
+            "stale_ticks", "holds", "frame_age_p95_s", "latency_p99_ms")  # fmt: skip
     print(" | ".join(head))
     for r in rows:
         print(" | ".join(str(r[k]) for k in keys))
