@@ -67,9 +67,10 @@ class ServoConfig:
     velocity it is sent at without leaving the velocity bound (an autopilot holds the last
     setpoint until the next; a starved companion sends it late); 0 = no such clip.
     ``max_state_age_s``: no new input is computed from a state older than this (s, autopilot
-    time, from the capture of the frame or the velocity estimate's stamp, whichever is
-    older, to the tick); ``max_open_loop_s``: a plan's inputs are flown at most this long (s)
-    past the measurement of the state it was solved from. A starved companion (frames or
+    time, to the tick: from the frame's capture beyond the camera's own minimum latency
+    ``vision.source.capture_latency_s``, or from the velocity estimate's stamp, whichever is
+    older); ``max_open_loop_s``: a plan's inputs are flown at most this long (s) past the
+    measurement of the state it was solved from. A starved companion (frames or
     telemetry late, solves late) flies the plan while it is valid, then holds: a zero
     velocity the autopilot's own loop keeps (:meth:`companion.daemon.Companion._hold`).
     """

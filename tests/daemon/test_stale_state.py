@@ -21,15 +21,21 @@ ROOT = Path(__file__).resolve().parents[2]
 T0 = 50_000_000  # autopilot us
 
 
-@pytest.fixture(scope="module")
-def companion() -> Companion:
+def _companion(capture_latency_s: float = 0.0) -> Companion:
     p = load_profile(ROOT / "config" / "sitl.yaml")
     servo = dataclasses.replace(
         p.servo, predict_latency=False, prepare_next_solve=False, status_rate_hz=0.0
     )
-    c = Companion(dataclasses.replace(p, servo=servo))
+    source = dataclasses.replace(p.vision.source, capture_latency_s=capture_latency_s)
+    vision = dataclasses.replace(p.vision, source=source)
+    c = Companion(dataclasses.replace(p, servo=servo, vision=vision))
     c.nmpc = c._build_nmpc()
     return c
+
+
+@pytest.fixture(scope="module")
+def companion() -> Companion:
+    return _companion()
 
 
 class Vehicle:
@@ -89,3 +95,14 @@ def test_on_arducopter_in_attitude_output_the_hold_is_level(companion) -> None:
     assert isinstance(hold, AttitudeSetpoint)
     np.testing.assert_allclose(hold.q, (1.0, 0.0, 0.0, 0.0), atol=1e-12)
     assert hold.thrust == c.profile.control.output.hover_thrust
+
+
+def test_a_cameras_own_latency_is_not_staleness() -> None:
+    """A video stream 0.3 s late by design (vision.source.capture_latency_s): its frames, 0.4 s
+    old at the tick, are solved on; 0.6 s old (0.3 s beyond its latency) they are not."""
+    c = _companion(capture_latency_s=0.3)
+    v = Vehicle(c)
+    assert isinstance(v.tick(T0, 0.4), AttitudeSetpoint) and c.stats.solves == 1
+    assert c.stats.stale_ticks == 0
+    v.tick(T0 + 100_000, 0.6)
+    assert c.stats.stale_ticks == 1 and c.stats.solves == 1
