@@ -90,7 +90,10 @@ def test_the_ci_draw_covers_every_fault_and_some_flights_above_w_bar(lim, camera
 
 @pytest.fixture(scope="module")
 def ci_campaign(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict, dict, Path]:
-    """One small campaign (8 flights, 2 at a time, fixed seed) shared by the checks below."""
+    """One small campaign (8 flights, one at a time, fixed seed) shared by the checks below.
+    One at a time: two SITLs and two companions at 2x on a 2-core host starved each other even
+    with nothing else running (frames 0.3-0.56 s old, 0.5 m/s crossed by 0.01-0.03 on the truth);
+    the loaded case is scripts/bench_loaded.py's."""
     out = tmp_path_factory.mktemp("campaign")
     cmd = [
         sys.executable,
@@ -98,13 +101,13 @@ def ci_campaign(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict, dict, P
         "--flights",
         str(CI_FLIGHTS),
         "--jobs",
-        "2",
+        "1",
         "--seed",
         str(CI_SEED),
         "--out",
         str(out),
     ]
-    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=230)
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=420)
     assert proc.returncode == 0, proc.stderr[-3000:]
     last = json.loads(proc.stdout.strip().splitlines()[-1])
     report = json.loads((out / "report.json").read_text())
@@ -113,7 +116,7 @@ def ci_campaign(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict, dict, P
 
 @pytest.mark.integration
 @pytest.mark.slow
-@pytest.mark.timeout(240)
+@pytest.mark.timeout(430)
 def test_small_campaign_runs_every_flight_without_hang_and_handles_every_fault(ci_campaign):
     last, report, out = ci_campaign
     assert last["flights"] == CI_FLIGHTS
