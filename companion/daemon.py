@@ -139,6 +139,7 @@ class Stats:
     fallbacks: int = 0
     solve_ms: list[float] = dataclasses.field(default_factory=list)
     late_solve_ms: list[float] = dataclasses.field(default_factory=list)  # finished late
+    solve_cpu_ms: list[float] = dataclasses.field(default_factory=list)  # every one, its CPU
     latency_ms: list[float] = dataclasses.field(default_factory=list)
     stage_ms: dict[str, list[float]] = dataclasses.field(
         default_factory=lambda: {name: [] for name in LATENCY_STAGES}
@@ -161,6 +162,10 @@ class Stats:
             "solve_ms_p99": round(_percentile(self.solve_ms, 99), 4),
             # Over every solve that finished, late ones included: what the budget bounds.
             "solve_ms_max": round(max(self.solve_ms + self.late_solve_ms, default=math.nan), 4),
+            # The solver thread's own CPU time: what the budget bounds on a host that holds
+            # the thread off (another process, a CPU quota).
+            "solve_cpu_ms_p95": round(_percentile(self.solve_cpu_ms, 95), 4),
+            "solve_cpu_ms_max": round(max(self.solve_cpu_ms, default=math.nan), 4),
             "latency_ms_median": round(_percentile(self.latency_ms, 50), 3),
             "latency_ms_p99": round(_percentile(self.latency_ms, 99), 3),
             "latency_stages_ms": {
@@ -614,6 +619,7 @@ class Companion:
             st_ = self.stats
             st_.solves += 1
             st_.solve_ms.append(result.solve_time_s * 1e3)
+            st_.solve_cpu_ms.append(result.solve_cpu_s * 1e3)
             if result.used_fallback:
                 st_.fallbacks += 1
                 self._solver_failures += 1
@@ -751,6 +757,7 @@ class Companion:
     def _count_late(self, fut: asyncio.Future[SolveResult]) -> None:
         if not fut.cancelled() and fut.exception() is None:
             self.stats.late_solve_ms.append(fut.result().solve_time_s * 1e3)
+            self.stats.solve_cpu_ms.append(fut.result().solve_cpu_s * 1e3)
 
     async def _follow_plan(self, u_pred: np.ndarray, t0_us: int) -> None:
         """Apply the plan's next inputs on time (t0 + k delta, autopilot clock) until a newer

@@ -78,7 +78,9 @@ class SolveStatus(enum.StrEnum):
 class SolveResult:
     """One control step. ``u`` (4,) = (h [m/s^2, V], psidot [rad/s]) to apply now;
     ``x_pred`` (N+1, 7) and ``u_pred`` (N, 4) the predicted nominal trajectory (None on a
-    fallback without a usable prediction); ``solve_time_s`` wall time of the whole call."""
+    fallback without a usable prediction); ``solve_time_s`` wall time of the whole call,
+    ``solve_cpu_s`` the CPU time its thread spent in it (what the budget bounds once the host
+    is busy: a thread the OS holds off for 100 ms has a long wall time it did not solve in)."""
 
     u: np.ndarray
     x_pred: np.ndarray | None
@@ -97,6 +99,7 @@ class SolveResult:
     # Largest soft-visibility slack of the plan (px at the image edge; 0 = every predicted
     # point inside its window, > 0 = the camera constraint could not be met by that much).
     visibility_slack_px: float = 0.0
+    solve_cpu_s: float = math.nan
 
 
 @dataclass(frozen=True)
@@ -1557,7 +1560,7 @@ class RobustNMPC:
         m/s^2 in V, and 0 for the yaw rate). Never raises: on any failure the result carries
         the fallback input.
         """
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         limit = self.config.solver.time_limit_s
         self._deadline = t0 + (limit if budget_s is None else min(budget_s, limit))
         try:
@@ -1566,11 +1569,12 @@ class RobustNMPC:
             log.exception("bad input offset; solving with none")
             self._bound_inputs(np.zeros(NU))
         try:
-            return self._solve(np.asarray(x, dtype=float).reshape(-1), t_s, t0)
+            result = self._solve(np.asarray(x, dtype=float).reshape(-1), t_s, t0)
         except Exception as exc:  # the control loop must keep going, whatever happened
             log.exception("NMPC solve raised; using the fallback")
             xx = np.asarray(x, dtype=float).reshape(-1)
-            return self._fallback_result(xx, t_s, t0, SolveStatus.FAILED, repr(exc))
+            result = self._fallback_result(xx, t_s, t0, SolveStatus.FAILED, repr(exc))
+        return replace(result, solve_cpu_s=time.thread_time() - c0)
 
     def prepare(self, x_next: np.ndarray, t_next_s: float) -> bool:
         """Advance-step warm start, for the time between two solves: solve P from
