@@ -606,8 +606,12 @@ class Companion:
         self._observe_disturbance(now_us, rz(yaw) @ x[4:7])
         if cfg.servo.predict_latency and cfg.servo.actuation_delay_s > 0:
             x = step_numpy(x, self._last_u, cfg.desired.height_m, cfg.servo.actuation_delay_s, 2)
-        measured_us = min(feat.capture_time_us, st.velocity_time_us or now_us)
-        if self._state_age_s(now_us, feat.capture_time_us, st.velocity_time_us) > 0:
+        # When the state was measured: the frame's capture beyond the camera's own minimum
+        # latency (which every frame has and the servo bridges), or the velocity estimate's
+        # stamp, whichever is older.
+        latency_us = round(self.vision_cfg.source.capture_latency_s * 1e6)
+        measured_us = min(feat.capture_time_us + latency_us, st.velocity_time_us or now_us)
+        if (now_us - measured_us) / 1e6 > cfg.servo.max_state_age_s:
             # A starved companion (frames or telemetry late) computes nothing for a state this
             # old: a plan still valid flies on (its follower), else the autopilot holds.
             self.stats.stale_ticks += 1
@@ -862,16 +866,6 @@ class Companion:
         return setpoint_for(
             sent, x, yaw, c.output.mode, c.delta_s, c.output.hover_thrust, v_max, error_v, u
         )
-
-    def _state_age_s(self, now_us: int, frame_us: int, velocity_us: int | None) -> float:
-        """How much older (s) than ``servo.max_state_age_s`` the state is at ``now_us``: its
-        frame (captured at ``frame_us``, beyond the camera's own minimum latency
-        ``vision.source.capture_latency_s``, which every frame has and the servo bridges) or
-        its velocity estimate (stamped ``velocity_us``), whichever is older; <= 0: fresh."""
-        limit_s = self.profile.servo.max_state_age_s
-        frame_s = (now_us - frame_us) / 1e6 - self.vision_cfg.source.capture_latency_s
-        velocity_s = 0.0 if velocity_us is None else (now_us - velocity_us) / 1e6
-        return max(frame_s, velocity_s) - limit_s
 
     def _plan_valid(self, t_us: int) -> bool:
         """The last plan may still be flown at ``t_us`` (autopilot us): no more than
