@@ -52,6 +52,7 @@ from companion.servo import (
     plan_step,
     predict_settled,
     setpoint_for,
+    starved_hold_s,
     state_vector,
     window_mean_velocity,
 )
@@ -75,6 +76,7 @@ EXIT_JOIN_S = 1.0  # wait at exit for a worker's running call (a solve or a dete
 JERK_SAMPLES = 16  # attitude samples searched for the jerk baseline (>= 20 ms at 100 Hz)
 UNDECODABLE = "undecodable"  # frames-rejected key of a frame that was not a JPEG
 ATTITUDE_WAIT_S = 0.05  # a frame waits this long (local s) for the attitude of its time
+GAP_MEMORY_S = 2.0  # autopilot s over which a late input's gap is forgotten (20 ticks)
 SOLVE_BUDGET = 0.9  # of delta (wall time at the autopilot clock's rate): a solve's hard limit
 
 
@@ -135,6 +137,7 @@ class Stats:
     busy_ticks: int = 0  # ticks that found the worker still on an older solve
     stale_ticks: int = 0  # ticks whose state was older than servo.max_state_age_s: no solve
     holds: int = 0  # servo ticks that held: no new input and no plan valid for the state
+    input_gap_ms_max: float = 0.0  # the longest time between two inputs applied (autopilot)
     prepared: int = 0  # preparations between frames that converged (next solve starts there)
     fallbacks: int = 0
     solve_ms: list[float] = dataclasses.field(default_factory=list)
@@ -156,6 +159,7 @@ class Stats:
             "busy_ticks": self.busy_ticks,
             "stale_ticks": self.stale_ticks,
             "holds": self.holds,
+            "input_gap_ms_max": round(self.input_gap_ms_max, 1),
             "prepared": self.prepared,
             "fallbacks": self.fallbacks,
             "solve_ms_median": round(_percentile(self.solve_ms, 50), 4),
@@ -217,6 +221,8 @@ class Companion:
         self._disturbance = DisturbanceObserver(sv.disturbance)
         self._sent_h_ned = np.zeros(3)  # the acceleration last sent (m/s^2, NED), since
         self._sent_us: int | None = None
+        self._applied_us: int | None = None  # when the servo's last input was applied
+        self._gap_s = profile.control.delta_s  # recent worst gap between inputs (autopilot s)
         self._last_result: SolveResult | None = None
         self._solving: asyncio.Future[SolveResult] | None = None
         self._last_result_us = 0
@@ -813,6 +819,8 @@ class Companion:
         sent = np.asarray(u, dtype=float) - self._input_offset(yaw)
         sent = np.clip(sent, -self.nmpc.u_max, self.nmpc.u_max)
         hold_s = self.profile.servo.hold_safe_s
+        if hold_s > 0:
+            hold_s = starved_hold_s(hold_s, self.profile.control.delta_s, self._gap_s)
         if v_v is not None and hold_s > 0:
             v_max = np.asarray(self.profile.control.bounds.v_max, dtype=float)
             sent = hold_safe_input(sent, v_v, self._input_offset(yaw)[:3], v_max, hold_s)
@@ -836,6 +844,7 @@ class Companion:
         ``v_v`` (m/s, V; the settled one where known); returns what is sent for it
         (:meth:`_sent`)."""
         self._last_u = np.asarray(u, dtype=float)
+        self._note_gap(self.link.autopilot_time_us() or t_us)
         sent = self._sent(self._last_u, yaw, v_v)
         self._last_sent = sent
         self._vertical.command(t_us, float(sent[2]))
@@ -852,6 +861,18 @@ class Companion:
             h_obs = velocity_move(self._last_u[:3], float(u[3]), v_v, c.delta_s, v_max)
         self._sent_h_ned = rz(yaw) @ h_obs
         return sent
+
+    def _note_gap(self, t_us: int) -> None:
+        """The gap since the last input applied, as applied (``t_us``, autopilot us: a starved
+        follower applies its inputs late), joins the recent worst gap,
+        which relaxes back to delta over GAP_MEMORY_S (:func:`companion.servo.starved_hold_s`)."""
+        delta = self.profile.control.delta_s
+        if self._applied_us is not None:
+            dt = max(t_us - self._applied_us, 0) / 1e6
+            relaxed = delta + (self._gap_s - delta) * math.exp(-dt / GAP_MEMORY_S)
+            self._gap_s = max(dt, relaxed)
+            self.stats.input_gap_ms_max = max(self.stats.input_gap_ms_max, dt * 1e3)
+        self._applied_us = t_us
 
     def _setpoint(self, u: np.ndarray, sent: np.ndarray, x: np.ndarray, yaw: float) -> Setpoint:
         """The link setpoint of the NMPC's input ``u``, ``sent`` for it (:meth:`_sent`), in the
@@ -899,6 +920,7 @@ class Companion:
         self._last_sent = np.zeros(4)
         self._vertical.command(t_us, 0.0)
         self._sent_us = None
+        self._applied_us = None  # the hold was sent: no input of the servo's held meanwhile
         self._disturbance.restart()
         att = self.link.state.attitude
         copter = arducopter(self.link.modes) is not None

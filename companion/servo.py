@@ -251,6 +251,15 @@ def hold_safe_input(
     return out
 
 
+def starved_hold_s(hold_safe_s: float, delta_s: float, gap_s: float) -> float:
+    """How long (s) an input sent now may have to be held: ``hold_safe_s`` (one sampling
+    interval ``delta_s`` and the autopilot's lag) stretched by how much the recent gaps
+    between the inputs sent, ``gap_s`` (autopilot s), have exceeded ``delta_s``. A companion
+    starved of CPU sends its next input late by about what it was late before (a CPU quota
+    freezes it every period), so the input must stay safe for that long too."""
+    return hold_safe_s + max(gap_s - delta_s, 0.0)
+
+
 def setpoint_for(
     u: np.ndarray,
     x: np.ndarray,

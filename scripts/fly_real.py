@@ -170,16 +170,9 @@ def fly_one(args: argparse.Namespace, d: Draw, out: Path) -> Outcome:
             threading.Thread(
                 target=_centre_sticks_when_flying, args=(truth, stop), daemon=True
             ).start()
-        cmd = [
-            sys.executable,
-            "-m",
-            "companion",
-            "run",
-            "--profile",
-            str(profile),
-            "--log-dir",
-            str(out),
-        ]
+        verb = "calibrate-lag" if args.calibrate_lag else "run"
+        cmd = [sys.executable, "-m", "companion", verb, "--profile", str(profile)]
+        cmd += ["--log-dir", str(out)]
         # ArduCopter's SERIAL0 (TCP 5760) holds its boot until a client connects: the companion
         # connects at once and waits there for the EKF (about 42 s) before it arms.
         companion = _Proc("companion", cmd, out / "companion.out", args.echo)
@@ -198,6 +191,8 @@ def fly_one(args: argparse.Namespace, d: Draw, out: Path) -> Outcome:
             follower.stop(5)
         for p in procs:
             terminate(p, 10)
+    if args.calibrate_lag:
+        return res
     summary = companion.json_event("companion_done") if companion is not None else None
     return _judge(res, summary, out, profile)
 
@@ -296,6 +291,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--flight-timeout", type=float, default=150.0, help="wall s per flight")
     p.add_argument("--echo", action="store_true", help="show the companion's log")
     p.add_argument(
+        "--calibrate-lag",
+        action="store_true",
+        help="run `companion calibrate-lag` instead of the servo (one flight; prints its lags)",
+    )
+    p.add_argument(
         "--param",
         action="append",
         default=[],
@@ -310,6 +310,23 @@ def build_parser() -> argparse.ArgumentParser:
         help="override a key of the profile, e.g. servo.attitude_lag_s=0.15",
     )
     return p
+
+
+def calibrate(args: argparse.Namespace, world: Any, target: np.ndarray) -> int:
+    """One ``companion calibrate-lag`` flight (first draw of ``--seed``: its takeoff height);
+    prints the lags it fitted and, last, its JSON document."""
+    d = draw(args.seed, args.only or 0, world.camera, target, world.target.disc_radius_m)
+    out = args.out / "calibrate-lag"
+    fly_one(args, d, out)
+    text = (out / "companion.out").read_text() if (out / "companion.out").exists() else ""
+    lines = [ln for ln in text.splitlines() if ln.strip()]
+    print("\n".join(ln for ln in lines if not ln.startswith("{")))
+    doc = out / "calibrate_lag.json"
+    if not doc.exists():
+        print(f"fly_real: calibrate-lag wrote no result (see {out / 'companion.out'})")
+        return 1
+    print(json.dumps(json.loads(doc.read_text())))
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -340,6 +357,8 @@ def main(argv: list[str] | None = None) -> int:
 
     world = load_config(args.profile, [])
     target = np.asarray(world.target.points_m, dtype=float)
+    if args.calibrate_lag:
+        return calibrate(args, world, target)
     indices = [args.only] if args.only is not None else list(range(args.flights))
     outcomes = []
     for i in indices:

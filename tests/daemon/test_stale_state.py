@@ -106,3 +106,30 @@ def test_a_cameras_own_latency_is_not_staleness() -> None:
     assert c.stats.stale_ticks == 0
     v.tick(T0 + 100_000, 0.6)
     assert c.stats.stale_ticks == 1 and c.stats.solves == 1
+
+
+def test_inputs_after_a_late_one_are_safe_to_hold_for_that_long_too() -> None:
+    """An input applied 0.35 s after the previous one (a CPU quota froze the companion) makes
+    the next inputs safe to hold 0.25 s longer than servo.hold_safe_s; the stretch relaxes
+    back over a few seconds of inputs on time."""
+    c = _companion()
+    hold_s, delta = c.profile.servo.hold_safe_s, c.profile.control.delta_s
+    v_max = float(c.profile.control.bounds.v_max[0])
+    v_v = np.array([v_max - 0.1, 0.0, 0.0])  # 0.1 m/s of room towards +x
+    push = np.array([float(c.nmpc.u_max[0]), 0.0, 0.0, 0.0])
+
+    t = [T0]
+
+    def sent_after(gaps_s: list[float]) -> float:
+        for gap in gaps_s:
+            t[0] += round(gap * 1e6)
+            c._note_gap(t[0])
+        return float(c._sent(push, 0.0, v_v)[0])
+
+    on_time = sent_after([delta] * 3)
+    assert on_time == pytest.approx(0.1 / hold_s)  # clipped by hold_safe_s alone
+    starved = sent_after([0.35])
+    assert starved == pytest.approx(0.1 / (hold_s + 0.35 - delta), rel=1e-6)
+    assert c.stats.input_gap_ms_max == pytest.approx(350.0)
+    recovered = sent_after([delta] * 200)  # 20 s of inputs on time
+    assert recovered == pytest.approx(on_time, rel=1e-3)

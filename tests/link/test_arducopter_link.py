@@ -134,8 +134,9 @@ def test_ground_to_guided_velocity_then_nogps_attitude_then_land():
 def test_velocity_lines_keep_the_bound_the_feed_forward_broke():
     """The measured failure, reproduced: the velocity due with the feed-forward flies about
     twice the 0.49 m/s bound (ArduCopter integrates the feed-forward); the link's velocity
-    lines keep it."""
-    with running_sitl("--no-camera", "--autopilot", "ardupilot", speed=SPEED) as sitl:
+    lines keep it. At half the other tests' speed: the stand-in outer loop closes every 0.1 s
+    of autopilot time, which a loaded suite host stretched at 5x (one failure in a suite run)."""
+    with running_sitl("--no-camera", "--autopilot", "ardupilot", speed=SPEED / 2) as sitl:
         res = run(flights(sitl, ("end+ff", "line"), 8.0), timeout=120.0)
     cap = float(V_MAX[0])
     assert res["end+ff"]["peak_speed_m_s"] > 1.4 * cap, res
