@@ -145,6 +145,10 @@ def fly_one(args: argparse.Namespace, d: Draw, out: Path) -> Outcome:
     }
     if args.output:
         changes["control.output.mode"] = args.output
+    if args.calibrate_lag:
+        # `run` waits for the autopilot's velocity estimate as long as it takes; calibrate-lag
+        # waits connect_timeout_s, and ArduCopter's EKF gives velocity about 42 s after boot.
+        changes["link.connect_timeout_s"] = 120.0
     for item in args.set:
         key, _, value = item.partition("=")
         changes[key] = yaml.safe_load(value)
