@@ -1,7 +1,7 @@
 # Hardware profile: an ArduCopter quadrotor (GUIDED mode) with a companion computer on
 # SERIAL2 and a downward IP camera streaming RTSP, tuned as the paper's experiment
-# (docs/model.md section 8). Same keys as config/px4-hardware.yaml, documented in README.md
-# ("Hardware profiles"); only the link, the camera source and the autopilot's parameters differ.
+# (docs/model.md section 8). Same keys as config/px4-hardware.yaml, documented in
+# docs/configuration.md; only the link, the camera source and the autopilot's parameters differ.
 # Bench test first, propellers off:  companion check --profile config/ardupilot-hardware.yaml
 # Teach the desired pose:            companion teach --profile config/ardupilot-hardware.yaml
 
@@ -91,7 +91,7 @@ link:
   # ArduCopter: GUIDED for velocity targets, GUIDED_NOGPS for attitude targets; on connect the
   # link sets GUID_OPTIONS bit 3 so SET_ATTITUDE_TARGET thrust is thrust, not a climb rate.
   autopilot: arducopter
-  backend: pymavlink             # mavsdk cannot fly ArduCopter (refused: see the README)
+  backend: pymavlink             # mavsdk cannot fly ArduCopter (refused: docs/configuration.md)
   arducopter_hold: brake         # hold / hand-back mode; loiter follows the RC throttle stick
   setpoint_rate_hz: 20.0
   heartbeat_rate_hz: 1.0
@@ -128,7 +128,7 @@ supervisor:
 servo:
   predict_latency: true
   # The next three: measure them in flight with `companion calibrate-lag --profile THIS`
-  # (README, "Operator tools and hardware profiles"), which prints the lines to paste here.
+  # (docs/operator.md), which prints the lines to paste here.
   actuation_delay_s: 0.01       # pure delay before a command acts (link; add the solve time)
   attitude_lag_s: 0.10          # tilt step's mean delay (commanded -> ATTITUDE) minus that delay
   attitude_lag_t2_s2: 0.0       # its T2 (second order; 0 = first-order lag)

@@ -1,6 +1,6 @@
 # Hardware profile: a PX4 quadrotor with a companion computer (Raspberry Pi class) on TELEM2
 # and a downward camera, tuned as the paper's experiment (docs/model.md section 8). Every key is
-# documented in README.md ("Hardware profiles"). Values marked CALIBRATE come from your rig.
+# documented in docs/configuration.md. Values marked CALIBRATE come from your rig.
 # Bench test first, propellers off:  companion check --profile config/px4-hardware.yaml
 # Teach the desired pose:            companion teach --profile config/px4-hardware.yaml
 
@@ -123,7 +123,7 @@ supervisor:
 servo:
   predict_latency: true
   # The next three: measure them in flight with `companion calibrate-lag --profile THIS`
-  # (README, "Operator tools and hardware profiles"), which prints the lines to paste here.
+  # (docs/operator.md), which prints the lines to paste here.
   actuation_delay_s: 0.01       # pure delay before a command acts (link; add the solve time)
   attitude_lag_s: 0.10          # tilt step's mean delay (commanded -> ATTITUDE) minus that delay
   attitude_lag_t2_s2: 0.0       # its T2 (second order; 0 = first-order lag)

@@ -50,7 +50,7 @@ DISPLAY_CLOCK_HZ = 50.0
 # no longer defines it: answered where the installed dialect still has it, else denied like
 # any message this SITL does not build.
 PROTOCOL_VERSION_ID: int | None = getattr(mavlink, "MAVLINK_MSG_ID_PROTOCOL_VERSION", None)
-# SITL-only test hooks (documented in the README), so tests and the campaign can inject faults
+# SITL-only test hooks (documented in docs/sitl.md), so tests and the campaign can inject faults
 # over MAVLink like a GCS would send any command: hide the target from the camera; cut the
 # API link for a while.
 CMD_SITL_HIDE_TARGET = mavlink.MAV_CMD_USER_1  # to component 100: param1 1 hide, 0 show
