@@ -1,10 +1,16 @@
-"""The repository carries its own description of the model (docs/model.md) and cites nothing a
-user cannot read: no file outside it, and every cited section of docs/model.md exists."""
+"""The documentation stays true to the code.
+
+The repository carries its own description of the model (docs/model.md) and cites nothing a
+user cannot read: no file outside it, and every cited section of docs/model.md exists.
+docs/configuration.md lists exactly the profile keys the loaders accept. Every command the
+README shows exists and answers --help; its figure and every relative link resolve."""
 
 from __future__ import annotations
 
+import os
 import re
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -162,3 +168,113 @@ def test_every_key_the_shipped_profiles_set_is_documented() -> None:
         used: set[str] = set()
         _yaml_keys(yaml.safe_load(path.read_text()), "", leaves, used)
         assert sorted(used - documented - sections) == [], path.name
+
+
+# ---------------------------------------------------------------- README.md
+
+FENCE = re.compile(r"^```[a-z]*\n(.*?)^```", re.MULTILINE | re.DOTALL)
+IMAGE = re.compile(r"!\[[^\]]*\]\(([^)\s]+)\)")
+LINK = re.compile(r"(?<!!)\[[^\]]*\]\(([^)\s]+)\)")
+
+
+def _readme() -> str:
+    return (ROOT / "README.md").read_text(encoding="utf-8")
+
+
+def _entry_point(name: str) -> list[str]:
+    """How to start a console script of this project: the one installed beside this Python
+    (as `.venv/bin/NAME` in the README), else its package's ``__main__``."""
+    script = Path(sys.executable).parent / name
+    return [str(script)] if script.is_file() else [sys.executable, "-m", name]
+
+
+def _readme_commands() -> tuple[set[tuple[str, ...]], set[str]]:
+    """(command lines to run with --help, shell scripts that must only exist) shown in the
+    README's code blocks. Only the program and its subcommand are taken: the options shown
+    are placeholders such as ``[--flights 10]``."""
+    commands: set[tuple[str, ...]] = set()
+    shell: set[str] = set()
+    for block in FENCE.findall(_readme()):
+        for line in block.splitlines():
+            words = [w for w in line.split("#")[0].split() if "=" not in w or w.startswith("-")]
+            if not words:
+                continue
+            program = words[0].removeprefix(".venv/bin/")
+            if program in ("companion", "sitl"):
+                sub = words[1] if len(words) > 1 and not words[1].startswith("-") else None
+                commands.add((program, sub) if sub else (program,))
+            elif program == "python" or program.endswith("/python"):
+                commands.add(("python", words[1]))
+            elif program.startswith("scripts/"):
+                shell.add(program)
+            else:
+                raise AssertionError(f"README command not understood: {line!r}")
+    # The commands table names the rest: `companion design`, `sitl camera`, `scripts/X.py`.
+    for row in re.findall(r"^\| (`.*?) \|", _readme(), flags=re.MULTILINE):
+        for name in re.findall(r"`([^`]+)`", row):
+            words = name.split()
+            if "*" in name:
+                continue  # a family of scripts, each listed in docs/benchmarks.md
+            if words[0] in ("companion", "sitl"):
+                commands.add(tuple(words[:2]))
+            elif words[0].startswith("scripts/") and words[0].endswith(".py"):
+                commands.add(("python", words[0]))
+    return commands, shell
+
+
+def test_every_command_in_the_readme_exists_and_its_help_runs() -> None:
+    commands, shell = _readme_commands()
+    # The README must keep showing its commands; an empty parse would pass vacuously.
+    assert {("companion", "check"), ("companion", "teach"), ("companion", "calibrate-lag")} <= (
+        commands
+    )
+    assert shell == {"scripts/demo", "scripts/test"}
+    for script in shell:
+        # Not run: both set up .venv and fly or test for minutes.
+        assert os.access(ROOT / script, os.X_OK), script
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    for command in sorted(commands):
+        if command[0] == "python":
+            argv = [sys.executable, str(ROOT / command[1])]
+        else:
+            argv = [*_entry_point(command[0]), *command[1:]]
+        done = subprocess.run(
+            [*argv, "--help"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=60
+        )
+        assert done.returncode == 0, f"{' '.join(command)} --help: {done.stderr[-500:]}"
+        assert "usage" in done.stdout.lower(), " ".join(command)
+
+
+def test_the_readme_figure_exists_and_is_tracked() -> None:
+    images = IMAGE.findall(_readme())
+    assert images, "the README shows no figure"
+    tracked = set(_tracked_text_files()) | set(
+        subprocess.run(
+            ["git", "ls-files", "docs/img"], cwd=ROOT, capture_output=True, text=True, check=True
+        ).stdout.split()
+    )
+    for image in images:
+        assert image.startswith("docs/img/"), image
+        assert (ROOT / image).is_file(), image
+        assert image in tracked, f"{image} is not committed"
+
+
+def test_every_relative_link_of_the_readme_and_docs_resolves() -> None:
+    pages = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+    broken = []
+    for page in pages:
+        text = page.read_text(encoding="utf-8")
+        for target in IMAGE.findall(text) + LINK.findall(text):
+            if "://" in target or target.startswith("#"):
+                continue
+            if not (page.parent / target.split("#")[0]).exists():
+                broken.append(f"{page.relative_to(ROOT)}: {target}")
+    assert broken == []
+
+
+def test_the_real_autopilot_table_sits_between_its_markers() -> None:
+    text = (ROOT / "docs" / "benchmarks.md").read_text(encoding="utf-8")
+    start, end = "<!-- real-autopilot-table -->", "<!-- /real-autopilot-table -->"
+    assert text.count(start) == 1 and text.count(end) == 1
+    table = text[text.index(start) : text.index(end)]
+    assert "| autopilot | output | passed |" in table
