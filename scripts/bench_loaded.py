@@ -4,16 +4,20 @@
         [--settings none,hog1,hog2,quota50,quota30] [--out logs/loaded] [--rejudge]
 
 A companion computer is never idle (camera drivers, logging, other processes), and a
-Raspberry-Pi-class CPU is several times slower than a desktop's. Each setting flies the same
-seeded campaign (``scripts/campaign.py``): ``none`` as it is; ``hogN`` with N busy processes
-beside the flights (on 2 cores: 1 or 2 of them taken); ``quotaP`` with each companion in a
-CPU quota of P % of one CPU (a cgroup: root). The table gives per setting the flights, those
-that crossed a bound on the truth within w_bar (violations), the late solves, the ticks that
-found the solver still busy, the ticks whose state was too old to solve on and the holds
-(summed over the flights), the frames' age at the tick (p95) and the frame-to-setpoint
-latency (p99 of the flights' p99s). The last line is one JSON object:
-``violations_loaded`` (over every setting but ``none``), and per setting. ``--rejudge``
-judges the flights already in ``--out`` again, flying none.
+Raspberry-Pi-class CPU is several times slower than a desktop's. Each setting flies the same seeded
+campaign (``scripts/campaign.py``): ``none`` as it is; ``hogN`` with N busy processes beside the
+flights (on 2 cores: 1 or 2 of them taken); ``quotaP`` with each companion in a CPU quota of P %
+of one CPU's real time (a cgroup: root). The campaign flies its SITL at ``SPEED`` times real
+time, and the companion's work per second of flight does not change with the speed: P % of real
+time is a cgroup quota of ``SPEED`` x P % of the wall clock (a 30 % quota at 2x starves it as a
+15 % quota would a real vehicle's companion). The hogs are not scaled: at 2x a busy core starves
+the companion twice as hard as it would in flight. The table gives per setting the flights,
+those that crossed a bound on the truth within w_bar (violations), the late solves, the ticks
+that found the solver still busy, the ticks whose state was too old to solve on and the holds
+(summed over the flights), the frames' age at the tick (p95) and the frame-to-setpoint latency
+(p99 of the flights' p99s). The last line is one JSON object: ``violations_loaded`` (over every
+setting but ``none``), and per setting. ``--rejudge`` judges the flights already in ``--out``
+again, flying none.
 """
 
 from __future__ import annotations
@@ -30,12 +34,13 @@ from typing import Any
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
+SPEED = 2.0  # scripts/campaign.py's SITL speed (a test keeps the two equal)
+QUOTAS = {"quota50": 0.5, "quota30": 0.3}  # of one CPU's real time
 SETTINGS = {
     "none": [],
     "hog1": ["--hogs", "1"],
     "hog2": ["--hogs", "2"],
-    "quota50": ["--companion-cpu-quota", "0.5"],
-    "quota30": ["--companion-cpu-quota", "0.3"],
+    **{k: ["--companion-cpu-quota", f"{q * SPEED:g}"] for k, q in QUOTAS.items()},
 }
 
 
@@ -125,7 +130,8 @@ def main(argv: list[str] | None = None) -> int:
     for name in names:
         rows.append(run_setting(name, args))
         r = rows[-1]
-        print(f"{name}: {r['violations']} violations of {r['flights']}", flush=True)
+        quota = f" (cgroup quota {QUOTAS[name] * SPEED:.0%})" if name in QUOTAS else ""
+        print(f"{name}{quota}: {r['violations']} violations of {r['flights']}", flush=True)
     head = ("setting", "flights", "violations", "passed", "hangs", "late solves", "busy ticks",
             "stale ticks", "holds", "frame age p95 s", "latency p99 ms")  # fmt: skip
     keys = ("setting", "flights", "violations", "passed", "hangs", "late_solves", "busy_ticks",
