@@ -1,4 +1,4 @@
-"""Helpers for the tests of the generated solver's source edits (companion.control.nmpc)."""
+"""Helpers for the tests of the generated solver's source edits (companion.control.source_edits)."""
 
 from __future__ import annotations
 

@@ -5,10 +5,11 @@ qrqp factorizes the KKT matrix of every QP iteration by a sparse Householder QR 
 order CasADi chooses by approximate minimum degree (AMD). The multiple-shooting KKT matrix is a
 chain of stages, and AMD interleaves them. Ordered stage by stage instead (the variables of
 stage k, then the rows that link them to stage k+1, then stage k+1's), the factors fill less,
-and the last stages come last: a partial refactorization (:func:`companion.control.nmpc.
-_refactorize_from_change`) redoes the columns from the first changed one on, and the bounds
-that change in a transient are mostly those of the horizon's later stages, where the tightened
-state bounds are narrowest (traced at N = 20, t = 0.5 s: 20 of 25 changes in stages 11-18).
+and the last stages come last: a partial refactorization (:func:`companion.control.
+source_edits._refactorize_from_change`) redoes the columns from the first changed one on, and
+the bounds that change in a transient are mostly those of the horizon's later stages, where
+the tightened state bounds are narrowest (traced at N = 20, t = 0.5 s: 20 of 25 changes in
+stages 11-18).
 
 Work is modelled as a Householder QR does it: each column costs its own reflection (the
 nonzeros of its column of V) plus one application of every earlier reflection its column of R

@@ -12,6 +12,7 @@ from source_edits import assert_same_closed_loop, spy_edit
 from companion.control import design as design_mod
 from companion.control import jit
 from companion.control import nmpc as nmpc_mod
+from companion.control import source_edits as edits
 from companion.control.closed_loop import PAPER_S0 as S0
 from companion.control.nmpc import RobustNMPC, with_solver
 
@@ -55,21 +56,21 @@ def test_generated_qrqp_line_search_gets_its_dual_floor(
 ) -> None:
     """The anchor of the round-off fix is in what this CasADi generates, and the edit lands
     right after it (a CasADi that moved it would leave qrqp cycling, only logged)."""
-    seen = spy_edit(monkeypatch, nmpc_mod, "_floor_dual_blocking")
+    seen = spy_edit(monkeypatch, edits, "_floor_dual_blocking")
     with caplog.at_level(logging.WARNING, logger="companion.control.nmpc"):
         nmpc = RobustNMPC(with_solver(paper_config, cache_dir=str(tmp_path)), design)
     assert len(seen) == 1 and not caplog.records
     source, out = seen[0]
-    anchor = nmpc_mod._QRQP_EDU
+    anchor = edits._QRQP_EDU
     assert source.count(anchor) == 1
-    assert f"{anchor}\n  {nmpc_mod._QRQP_EDU_FLOOR}" in out
-    assert out.replace(f"\n  {nmpc_mod._QRQP_EDU_FLOOR}", "") == source
+    assert f"{anchor}\n  {edits._QRQP_EDU_FLOOR}" in out
+    assert out.replace(f"\n  {edits._QRQP_EDU_FLOOR}", "") == source
     assert nmpc.solve(S0).status == "solved"
 
 
 def test_dual_floor_leaves_unknown_source_alone(caplog) -> None:
     with caplog.at_level(logging.WARNING, logger="companion.control.nmpc"):
-        assert nmpc_mod._floor_dual_blocking("int main(void) { return 0; }\n") == (
+        assert edits._floor_dual_blocking("int main(void) { return 0; }\n") == (
             "int main(void) { return 0; }\n"
         )
     assert any("line search" in r.message for r in caplog.records)
@@ -88,15 +89,15 @@ def test_generated_qrqp_refactorizes_from_the_first_changed_column(
         dataclasses.replace(paper_config, horizon_s=horizon_s), cache_dir=str(tmp_path / "partial")
     )
     design_n = design_mod.design(cfg, 1.0)
-    seen = spy_edit(monkeypatch, nmpc_mod, "_refactorize_from_change")
+    seen = spy_edit(monkeypatch, edits, "_refactorize_from_change")
     with caplog.at_level(logging.WARNING, logger="companion.control.nmpc"):
         partial = RobustNMPC(cfg, design_n)
     assert len(seen) == 1 and not caplog.records
     out = seen[0][1]
     assert out.count("casadi_qr_from(") == 2 and out.count("kkt_compare") == 5
     assert out.count("if (alpha != 0) {") == 2 and out.count("if (alpha == 0) continue;") == 1
-    monkeypatch.setattr(nmpc_mod, "_refactorize_from_change", lambda source: source)
-    monkeypatch.setattr(nmpc_mod, "_skip_zero_work", lambda source: source)
+    monkeypatch.setattr(edits, "_refactorize_from_change", lambda source: source)
+    monkeypatch.setattr(edits, "_skip_zero_work", lambda source: source)
     whole = RobustNMPC(with_solver(cfg, cache_dir=str(tmp_path / "whole")), design_n)
     assert_same_closed_loop(partial, whole, S0, atol=None)
 
@@ -111,14 +112,14 @@ def test_dual_line_search_on_crossing_times_answers_as_the_generated_one(
     once a segment)."""
     cfg = dataclasses.replace(paper_config, horizon_s=horizon_s)
     design_n = design_mod.design(cfg, 1.0)
-    seen = spy_edit(monkeypatch, nmpc_mod, "_dual_blocking_by_crossings")
+    seen = spy_edit(monkeypatch, edits, "_dual_blocking_by_crossings")
     with caplog.at_level(logging.WARNING):
         lines = RobustNMPC(with_solver(cfg, cache_dir=str(tmp_path / "lines")), design_n)
     assert len(seen) == 1 and not caplog.records
     source, out = seen[0]
-    assert source.count(nmpc_mod._QRQP_DUAL_BLOCKING) == 1
-    assert out.count("casadi_qrqp_rebase(") == 3 and nmpc_mod._QRQP_DUAL_BLOCKING not in out
-    monkeypatch.setattr(nmpc_mod, "_dual_blocking_by_crossings", lambda source: source)
+    assert source.count(edits._QRQP_DUAL_BLOCKING) == 1
+    assert out.count("casadi_qrqp_rebase(") == 3 and edits._QRQP_DUAL_BLOCKING not in out
+    monkeypatch.setattr(edits, "_dual_blocking_by_crossings", lambda source: source)
     segments = RobustNMPC(with_solver(cfg, cache_dir=str(tmp_path / "segments")), design_n)
     assert assert_same_closed_loop(lines, segments, S0) > 50
 
@@ -133,7 +134,7 @@ def test_dual_line_search_on_crossing_times_answers_as_the_generated_one(
 )
 def test_qrqp_edits_leave_unknown_source_alone(edit: str, says: str, caplog) -> None:
     with caplog.at_level(logging.WARNING, logger="companion.control.nmpc"):
-        assert getattr(nmpc_mod, edit)("int main(void) { return 0; }\n") == (
+        assert getattr(edits, edit)("int main(void) { return 0; }\n") == (
             "int main(void) { return 0; }\n"
         )
     assert any(says in r.message for r in caplog.records)
@@ -163,9 +164,9 @@ def test_generated_solver_without_its_report_line_runs_sqpmethod(
     loop it answers as the generated solver does, whose report counts the same iterations."""
     ref = RobustNMPC(paper_config, design)
     assert isinstance(ref.backend, nmpc_mod._GeneratedBackend)
-    monkeypatch.setattr(nmpc_mod, "_LAM_P_COPY", "no such line")
+    monkeypatch.setattr(edits, "_LAM_P_COPY", "no such line")
     with pytest.raises(RuntimeError, match="lam_p"):
-        nmpc_mod._report_convergence("int main(void) { return 0; }\n")
+        edits._report_convergence("int main(void) { return 0; }\n")
     with caplog.at_level(logging.WARNING):
         nmpc = RobustNMPC(with_solver(paper_config, cache_dir=str(tmp_path)), design)
     assert isinstance(nmpc.backend, nmpc_mod._NlpsolBackend) and nmpc.compiled

@@ -14,6 +14,7 @@ from source_edits import assert_same_closed_loop, spy_edit
 from companion.control import design as design_mod
 from companion.control import kkt_order
 from companion.control import nmpc as nmpc_mod
+from companion.control import source_edits as edits
 from companion.control.closed_loop import PAPER_S0 as S0
 from companion.control.nmpc import RobustNMPC, with_solver
 
@@ -90,13 +91,13 @@ def test_generated_solver_in_stage_order_answers_as_in_casadis_order(
     stage order takes the same iterations to the same solution, to round-off."""
     cfg = dataclasses.replace(paper_config, horizon_s=1.0)
     design_n = design_mod.design(cfg, 1.0)
-    seen = spy_edit(monkeypatch, nmpc_mod, "stage_ordered_qr")
+    seen = spy_edit(monkeypatch, edits, "stage_ordered_qr")
     with caplog.at_level(logging.WARNING):
         staged = RobustNMPC(with_solver(cfg, cache_dir=str(tmp_path / "stage")), design_n)
     assert len(seen) == 1 and not caplog.records
     source, out = seen[0]
     assert out != source and len(out.splitlines()) != len(source.splitlines())
-    monkeypatch.setattr(nmpc_mod, "stage_ordered_qr", lambda source, keys: source)
+    monkeypatch.setattr(edits, "stage_ordered_qr", lambda source, keys: source)
     amd = RobustNMPC(with_solver(cfg, cache_dir=str(tmp_path / "amd")), design_n)
     assert_same_closed_loop(staged, amd, S0)
 

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from companion.control import nmpc as nmpc_mod
+from companion.control import nmpc_backends as backends
 from companion.control import staged
 from companion.control.closed_loop import PAPER_S0 as S0
 from companion.control.nmpc import RobustNMPC, with_solver
@@ -125,7 +126,7 @@ def test_the_generated_solver_runs_on_the_staged_oracle(
     nmpc = RobustNMPC(with_solver(paper_config, cache_dir=str(tmp_path)), design)
     assert isinstance(nmpc.backend, nmpc_mod._GeneratedBackend)
     assert len(list(tmp_path.glob("nmpc_sqpmethod_qrqp_n4_oracle_*.so"))) == 1
-    monkeypatch.setattr(nmpc_mod, "_staged_oracle", lambda *args: None)
+    monkeypatch.setattr(backends, "_staged_oracle", lambda *args: None)
     plain = RobustNMPC(with_solver(paper_config, cache_dir=str(tmp_path / "plain")), design)
     assert not list((tmp_path / "plain").glob("*_oracle_*.so"))
     _fly_alike(nmpc, plain)
