@@ -8,7 +8,10 @@ Modules, one job each:
   by h (beyond the paper).
 - ``design``      -- the offline design of Remark 1 (K, P, eps, L, margins, conditions).
 - ``design_cli``  -- ``companion design --profile P``.
-- ``nmpc``        -- :class:`RobustNMPC`, problem P and Algorithm 1, never raising in the loop.
+- ``nmpc``        -- :class:`RobustNMPC`, Algorithm 1 on problem P, never raising in the loop.
+- ``nmpc_problem`` -- problem P as a CasADi NLP: its decision vector's layout, bounds, cost.
+- ``nmpc_backends`` -- the solvers of P (nlpsol, the generated C SQP, Opti) and their options.
+- ``source_edits`` -- the edits of the generated solver's C source (its report, qrqp's speed-ups).
 - ``setpoints``   -- (h, psidot) -> attitude / velocity targets for the autopilot.
 - ``closed_loop`` -- a closed-loop simulator on the numpy model with bounded disturbances.
 """
