@@ -12,14 +12,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from campaign import (
-    FAULT_KINDS,
-    PROFILE,
-    ROOT,
-    draw_flight,
-    limits_from_profile,
-    sitl_args,
-)
+from campaign_draw import FAULT_KINDS, draw_flight, limits_from_profile, sitl_args
+from flightlib import PROFILE, ROOT
 
 from sitl.camera.pinhole import inside_image, project_points, quaternion_from_euler
 from sitl.cli import load_config

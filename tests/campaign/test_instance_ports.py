@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from campaign import BASE_PORTS, InstancePool
-from flightlib import free_instance
+from campaign_fly import InstancePool
+from flightlib import BASE_PORTS, free_instance
 
 
 def ports(n: int) -> set[int]:

@@ -10,17 +10,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from campaign import (
-    HOLD_MODE,
-    OFFBOARD_MODE,
-    PROFILE,
-    Fault,
-    draw_flight,
-    excuse_the_return,
-    judge_flight,
-    limits_from_profile,
-)
-from flightlib import FlightResult
+from campaign_draw import Fault, draw_flight, limits_from_profile
+from campaign_judge import HOLD_MODE, OFFBOARD_MODE, excuse_the_return, judge_flight
+from flightlib import PROFILE, FlightResult
 
 from sitl.cli import load_config
 
