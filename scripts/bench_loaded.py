@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
-SPEED = 2.0  # scripts/campaign.py's SITL speed (a test keeps the two equal)
+SPEED = 2.0  # the campaign's SITL speed, campaign_fly.SPEED (a test keeps the two equal)
 QUOTAS = {"quota50": 0.5, "quota30": 0.3}  # of one CPU's real time
 SETTINGS = {
     "none": [],
