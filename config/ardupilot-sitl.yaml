@@ -70,8 +70,9 @@ control:
     # 0.07: braking a 2 m/s^2 descent through the thrust's ~0.02 s lag overshoots by 0.04 m/s,
     # and with 0.45 one flight of 218 crossed 0.5 by 0.005 (campaign, seed 1).
     # ArduCopter SITL, vertically: its velocity loop overshot the 0.43 of the SITL profile by
-    # 0.08-0.11 m/s (4 of 4 flights, 1 s into the servo's first descent).
-    v_max: [0.45, 0.45, 0.35]
+    # 0.08-0.11 m/s (4 of 4 flights, 1 s into the servo's first descent). Horizontally: its
+    # velocity loop flew 0.45 up to 0.51 m/s (3 of 10 flights past 0.5, 2-3 s into the servo).
+    v_max: [0.42, 0.42, 0.35]
     h_max: [2.0, 2.0, 2.0]
     yaw_rate_max: 0.3
   terminal:
