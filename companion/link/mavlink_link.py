@@ -25,6 +25,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from companion.link import arducopter as ac
 from companion.link.base import TelemetryWaits
 from companion.link.clock import AutopilotClock
+from companion.link.common import command_name, message_interval_us, result_name
 from companion.link.config import LinkConfig
 from companion.link.errors import (
     CommandRejectedError,
@@ -56,17 +57,6 @@ ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
 IN_PROGRESS = mavlink.MAV_RESULT_IN_PROGRESS
 MAX_IN_PROGRESS_WAITS = 10  # IN_PROGRESS ACKs extend a command's wait at most this many times
 TIMESYNC_PENDING = 16
-
-
-def command_name(command: int) -> str:
-    """``MAV_CMD_COMPONENT_ARM_DISARM`` for 400, or ``MAV_CMD_<n>`` if unknown."""
-    entry = mavlink.enums["MAV_CMD"].get(command)
-    return entry.name if entry is not None else f"MAV_CMD_{command}"
-
-
-def result_name(result: int) -> str:
-    entry = mavlink.enums["MAV_RESULT"].get(result)
-    return entry.name if entry is not None else f"MAV_RESULT_{result}"
 
 
 class _Sink:
@@ -750,7 +740,7 @@ class MavlinkLink(TelemetryWaits):
 
     async def set_message_interval(self, msg_id: int, rate_hz: float) -> int:
         """MAV_CMD_SET_MESSAGE_INTERVAL at ``rate_hz`` (autopilot clock; 0 stops the stream)."""
-        interval_us = -1.0 if rate_hz <= 0 else 1e6 / rate_hz
+        interval_us = message_interval_us(rate_hz)
         return await self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id), interval_us)
 
     # ------------------------------------------------------------------ GCS helpers

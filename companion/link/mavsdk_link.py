@@ -64,6 +64,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from companion.link.base import TelemetryWaits
 from companion.link.clock import AutopilotClock
+from companion.link.common import command_name, message_interval_us
 from companion.link.config import LinkConfig
 from companion.link.errors import (
     CommandRejectedError,
@@ -293,7 +294,7 @@ class MavsdkLink(TelemetryWaits):
             raise ProfileMismatchError(ARDUCOPTER_REFUSAL)
         for name, rate_hz in self.cfg.stream_rates_hz.items():
             msg_id = getattr(mavlink, f"MAVLINK_MSG_ID_{name}")
-            interval_us = -1.0 if rate_hz <= 0 else 1e6 / rate_hz
+            interval_us = message_interval_us(rate_hz)
             try:
                 result = await self.command(
                     mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id), interval_us
@@ -627,8 +628,7 @@ class MavsdkLink(TelemetryWaits):
             self.cfg.target_component,
             json.dumps(fields),
         )
-        entry = mavlink.enums["MAV_CMD"].get(command)
-        name = entry.name if entry is not None else f"MAV_CMD_{command}"
+        name = command_name(command)
         try:
             ack = await self._call(name, self._direct.send_command(msg))
         except MavlinkDirectError as exc:
