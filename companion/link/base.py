@@ -1,4 +1,5 @@
-"""What every backend of :class:`VehicleLink` does the same way: waiting on telemetry.
+"""What every backend of :class:`VehicleLink` does the same way: waiting on telemetry, owning
+its tasks, and the bookkeeping around commands and setpoints that does not touch the wire.
 
 A backend keeps a :class:`VehicleState` in ``_state``, sets the ``_changed`` event on every
 telemetry update, and has an :class:`AutopilotClock` in ``clock``.
@@ -11,22 +12,28 @@ import contextlib
 import logging
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from typing import Any
 
+from pymavlink.dialects.v20 import common as mavlink
+
 from companion.link.clock import AutopilotClock
+from companion.link.common import result_name
 from companion.link.config import LinkConfig
 from companion.link.errors import ConnectTimeoutError, LinkError, ModeTimeoutError
-from companion.link.interface import VehicleLink
+from companion.link.interface import SentSetpoint, SetpointListener, VehicleLink
 from companion.link.modes import FlightMode
+from companion.link.setpoints import Setpoint
 from companion.link.state import AttitudeSink, VehicleState
 
 log = logging.getLogger("companion.link")
 
 
 class TelemetryWaits(VehicleLink):
-    """The clock, health, sinks, owned tasks and waits on the live state: concrete for every
-    backend (which sets ``cfg``, ``_state``, ``_changed``, ``clock``, ``_sinks``, ``_tasks``)."""
+    """The clock, health, sinks, owned tasks, waits on the live state and the sent-setpoint
+    record: concrete for every backend (which sets ``cfg``, ``_state``, ``_changed``, ``clock``,
+    ``_sinks``, ``_tasks``, ``_setpoint_listeners``, ``setpoints_sent``, ``last_sent``,
+    ``stream_started_us``, and has ``set_message_interval``)."""
 
     cfg: LinkConfig
     _state: VehicleState
@@ -34,8 +41,29 @@ class TelemetryWaits(VehicleLink):
     clock: AutopilotClock
     _sinks: list[AttitudeSink]
     _tasks: set[asyncio.Task[Any]]
+    _setpoint_listeners: list[SetpointListener]
     setpoints_sent: int
+    last_sent: SentSetpoint | None
     stream_started_us: int | None
+    set_message_interval: Callable[[int, float], Awaitable[int]]
+
+    @property
+    def state(self) -> VehicleState:
+        return self._state
+
+    def add_setpoint_listener(self, listener: SetpointListener) -> None:
+        self._setpoint_listeners.append(listener)
+
+    def _record_sent(self, sp: Setpoint, ap_us: int | None) -> None:
+        """Count ``sp`` as sent now, stamped ``ap_us``, and tell every setpoint listener."""
+        self.setpoints_sent += 1
+        sent = SentSetpoint(sp, self.setpoints_sent, time.monotonic(), ap_us)
+        self.last_sent = sent
+        for listener in self._setpoint_listeners:
+            try:
+                listener(sent)
+            except Exception:  # a broken listener must not stop the stream
+                log.exception("setpoint listener failed")
 
     def autopilot_time_us(self, local_s: float | None = None) -> int | None:
         return self.clock.estimate(time.monotonic() if local_s is None else local_s)
@@ -58,6 +86,27 @@ class TelemetryWaits(VehicleLink):
         self._tasks.discard(task)
         if not task.cancelled() and task.exception() is not None:
             log.error("link task %s failed: %r", task.get_name(), task.exception())
+
+    async def _end_tasks(self) -> None:
+        """Cancel every task the link owns and give them 1 s to wind down."""
+        tasks = list(self._tasks)
+        for task in tasks:
+            task.cancel()
+        if tasks:
+            await asyncio.wait(tasks, timeout=1.0)
+
+    async def _request_streams(self, tolerated: type[Exception]) -> None:
+        """SET_MESSAGE_INTERVAL for every stream of ``stream_rates_hz``. A ``tolerated`` error
+        or a refusal is logged, not fatal: telemetry health tells later whether it matters."""
+        for name, rate_hz in self.cfg.stream_rates_hz.items():
+            msg_id = getattr(mavlink, f"MAVLINK_MSG_ID_{name}")
+            try:
+                result = await self.set_message_interval(msg_id, rate_hz)
+            except tolerated as exc:
+                log.warning("stream %s: %s", name, exc)
+                continue
+            if result != mavlink.MAV_RESULT_ACCEPTED:
+                log.warning("stream %s at %g Hz refused: %s", name, rate_hz, result_name(result))
 
     async def _wait_primed(self, min_sent: int) -> None:
         """Until ``offboard_prime_s`` (autopilot s) of setpoints, and at least ``min_sent``,
@@ -112,6 +161,16 @@ class TelemetryWaits(VehicleLink):
                 f" {s.last_heartbeat_local_s is not None}, attitude"
                 f" {s.last_attitude_local_s is not None}, velocity"
                 f" {s.last_velocity_local_s is not None})"
+            ) from None
+
+    async def _wait_armed(self, armed: bool) -> None:
+        # The ACK comes before the next HEARTBEAT: callers want the state to agree on return.
+        try:
+            await self._wait_for(lambda: self._state.armed is armed, self.cfg.mode_timeout_s)
+        except TimeoutError:
+            raise LinkError(
+                f"{'arm' if armed else 'disarm'} accepted but HEARTBEAT still shows"
+                f" {'disarmed' if armed else 'armed'} after {self.cfg.mode_timeout_s:g} s"
             ) from None
 
     async def wait_mode(self, mode: FlightMode, timeout_s: float) -> None:

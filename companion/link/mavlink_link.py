@@ -123,19 +123,12 @@ class MavlinkLink(TelemetryWaits):
 
     # ------------------------------------------------------------------ properties
     @property
-    def state(self) -> VehicleState:
-        return self._state
-
-    @property
     def transport(self) -> Transport:
         return self._transport
 
     @property
     def streaming(self) -> bool:
         return self._stream_task is not None and not self._stream_task.done()
-
-    def add_setpoint_listener(self, listener: SetpointListener) -> None:
-        self._setpoint_listeners.append(listener)
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -164,15 +157,7 @@ class MavlinkLink(TelemetryWaits):
             if why:
                 raise ConnectTimeoutError(f"{exc} (last: {why})") from None
             raise
-        for name, rate_hz in self.cfg.stream_rates_hz.items():
-            msg_id = getattr(mavlink, f"MAVLINK_MSG_ID_{name}")
-            try:
-                result = await self.set_message_interval(msg_id, rate_hz)
-            except CommandTimeoutError as exc:
-                log.warning("stream %s: %s", name, exc)
-                continue
-            if result != ACCEPTED:
-                log.warning("stream %s at %g Hz refused: %s", name, rate_hz, result_name(result))
+        await self._request_streams(CommandTimeoutError)
         if arducopter(self.modes) is not None:
             await self._arducopter_thrust_as_thrust()
         log.info(
@@ -187,15 +172,11 @@ class MavlinkLink(TelemetryWaits):
             return
         self._closed = True
         self.stop_streaming()
-        tasks = list(self._tasks)
-        for task in tasks:
-            task.cancel()
         for futs in self._acks.values():
             for fut in futs:
                 if not fut.done():
                     fut.cancel()
-        if tasks:
-            await asyncio.wait(tasks, timeout=1.0)
+        await self._end_tasks()
         self._transport.close()
         await self._transport.wait_closed()
         if self._tlog is not None:
@@ -450,14 +431,7 @@ class MavlinkLink(TelemetryWaits):
             attitude_mask,
         )
         self._send(msg)
-        self.setpoints_sent += 1
-        sent = SentSetpoint(sp, self.setpoints_sent, time.monotonic(), ap_us)
-        self.last_sent = sent
-        for listener in self._setpoint_listeners:
-            try:
-                listener(sent)
-            except Exception:  # a broken listener must not stop the stream
-                log.exception("setpoint listener failed")
+        self._record_sent(sp, ap_us)
 
     async def _stream_loop(self) -> None:
         """Re-send the latest setpoint every period of autopilot time.
@@ -540,16 +514,6 @@ class MavlinkLink(TelemetryWaits):
         result = await self.command(command, *params)
         if result != ACCEPTED:
             raise CommandRejectedError(command, command_name(command), result, result_name(result))
-
-    async def _wait_armed(self, armed: bool) -> None:
-        # The ACK comes before the next HEARTBEAT: callers want the state to agree on return.
-        try:
-            await self._wait_for(lambda: self._state.armed is armed, self.cfg.mode_timeout_s)
-        except TimeoutError:
-            raise LinkError(
-                f"{'arm' if armed else 'disarm'} accepted but HEARTBEAT still shows"
-                f" {'disarmed' if armed else 'armed'} after {self.cfg.mode_timeout_s:g} s"
-            ) from None
 
     async def arm(self) -> None:
         """Arm; returns once the HEARTBEAT shows armed."""

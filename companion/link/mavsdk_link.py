@@ -213,7 +213,7 @@ class MavsdkLink(TelemetryWaits):
         self._setpoint: Setpoint | None = None  # the caller's latest (None: not streaming)
         self._setpoint_us: int | None = None  # autopilot time of the caller's latest
         self._held = False  # the watchdog replaced the caller's setpoint
-        self._listeners: list[SetpointListener] = []
+        self._setpoint_listeners: list[SetpointListener] = []
         self.setpoints_sent = 0
         self.last_sent: SentSetpoint | None = None
         self.stream_started_us: int | None = None
@@ -224,15 +224,8 @@ class MavsdkLink(TelemetryWaits):
 
     # ------------------------------------------------------------------ properties
     @property
-    def state(self) -> VehicleState:
-        return self._state
-
-    @property
     def streaming(self) -> bool:
         return self._setpoint is not None
-
-    def add_setpoint_listener(self, listener: SetpointListener) -> None:
-        self._listeners.append(listener)
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -292,18 +285,7 @@ class MavsdkLink(TelemetryWaits):
         await self._wait_first_heartbeat(str(self.url))
         if self._ardupilot_seen:
             raise ProfileMismatchError(ARDUCOPTER_REFUSAL)
-        for name, rate_hz in self.cfg.stream_rates_hz.items():
-            msg_id = getattr(mavlink, f"MAVLINK_MSG_ID_{name}")
-            interval_us = message_interval_us(rate_hz)
-            try:
-                result = await self.command(
-                    mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id), interval_us
-                )
-            except LinkError as exc:
-                log.warning("stream %s: %s", name, exc)
-                continue
-            if result != mavlink.MAV_RESULT_ACCEPTED:
-                log.warning("stream %s at %g Hz refused: result %d", name, rate_hz, result)
+        await self._request_streams(LinkError)
         log.info(
             "connected to system %d over MAVSDK (%s, %s)",
             self.cfg.target_system,
@@ -367,11 +349,7 @@ class MavsdkLink(TelemetryWaits):
             with contextlib.suppress(TimeoutError):
                 async with asyncio.timeout(wait_s):
                     await asyncio.shield(sender)
-        tasks = list(self._tasks)
-        for task in tasks:
-            task.cancel()
-        if tasks:
-            await asyncio.wait(tasks, timeout=1.0)
+        await self._end_tasks()
         if self._sdk is not None:
             self._sdk.destroy()  # destroys the plugins with it, and ends MAVSDK's threads
             self._sdk = None
@@ -521,7 +499,7 @@ class MavsdkLink(TelemetryWaits):
                     self.send_failures += 1
                     log.warning("offboard %s failed: %s", method, exc)
                     continue
-                self._sent(arg)
+                self._record_sent(arg, self.autopilot_time_us())
             elif kind == "start":
                 fut: asyncio.Future[None] = arg
                 try:
@@ -539,16 +517,6 @@ class MavsdkLink(TelemetryWaits):
         if self._offboard is not None:
             self._offboard.destroy()
             self._offboard = None
-
-    def _sent(self, sp: Setpoint) -> None:
-        self.setpoints_sent += 1
-        sent = SentSetpoint(sp, self.setpoints_sent, time.monotonic(), self.autopilot_time_us())
-        self.last_sent = sent
-        for listener in self._listeners:
-            try:
-                listener(sent)
-            except Exception:  # a broken listener must not stop the stream
-                log.exception("setpoint listener failed")
 
     async def _watchdog(self) -> None:
         """Replace a setpoint the caller has not renewed for ``watchdog_s`` (autopilot time)
@@ -637,15 +605,6 @@ class MavsdkLink(TelemetryWaits):
             ) from exc
         return int(json.loads(ack.fields_json)["result"])
 
-    async def _wait_armed(self, armed: bool) -> None:
-        try:
-            await self._wait_for(lambda: self._state.armed is armed, self.cfg.mode_timeout_s)
-        except TimeoutError:
-            raise LinkError(
-                f"{'arm' if armed else 'disarm'} accepted but HEARTBEAT still shows"
-                f" {'disarmed' if armed else 'armed'} after {self.cfg.mode_timeout_s:g} s"
-            ) from None
-
     async def arm(self) -> None:
         """Arm; returns once the HEARTBEAT shows armed."""
         await self._run_action(400, "MAV_CMD_COMPONENT_ARM_DISARM", self._action_api.arm)
@@ -696,6 +655,11 @@ class MavsdkLink(TelemetryWaits):
                 )
         if wait:
             await self.wait_mode(mode, self.cfg.mode_timeout_s)
+
+    async def set_message_interval(self, msg_id: int, rate_hz: float) -> int:
+        """MAV_CMD_SET_MESSAGE_INTERVAL at ``rate_hz`` (autopilot clock; 0 stops the stream)."""
+        interval_us = message_interval_us(rate_hz)
+        return await self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id), interval_us)
 
     async def _start_offboard_now(self) -> None:
         self._check_open()
