@@ -20,7 +20,12 @@ from pymavlink.dialects.v20 import common as mavlink
 from companion.link.clock import AutopilotClock
 from companion.link.common import result_name
 from companion.link.config import LinkConfig
-from companion.link.errors import ConnectTimeoutError, LinkError, ModeTimeoutError
+from companion.link.errors import (
+    ConnectTimeoutError,
+    LinkError,
+    ModeTimeoutError,
+    NoSetpointError,
+)
 from companion.link.interface import SentSetpoint, SetpointListener, VehicleLink
 from companion.link.modes import FlightMode
 from companion.link.setpoints import Setpoint
@@ -33,7 +38,7 @@ class TelemetryWaits(VehicleLink):
     """The clock, health, sinks, owned tasks, waits on the live state and the sent-setpoint
     record: concrete for every backend (which sets ``cfg``, ``_state``, ``_changed``, ``clock``,
     ``_sinks``, ``_tasks``, ``_setpoint_listeners``, ``setpoints_sent``, ``last_sent``,
-    ``stream_started_us``, and has ``set_message_interval``)."""
+    ``stream_started_us``, ``_setpoint``, and has ``streaming`` and ``set_message_interval``)."""
 
     cfg: LinkConfig
     _state: VehicleState
@@ -45,6 +50,8 @@ class TelemetryWaits(VehicleLink):
     setpoints_sent: int
     last_sent: SentSetpoint | None
     stream_started_us: int | None
+    _setpoint: Setpoint | None
+    streaming: bool
     set_message_interval: Callable[[int, float], Awaitable[int]]
 
     @property
@@ -123,6 +130,17 @@ class TelemetryWaits(VehicleLink):
 
         with contextlib.suppress(TimeoutError):
             await self._wait_for(primed, self.cfg.offboard_prime_s * 2 + 1.0)
+
+    async def _prime_offboard(self, min_sent: int) -> None:
+        """:meth:`_wait_primed` on a running stream; NoSetpointError if there is none before
+        or after (``stop_streaming`` meanwhile)."""
+        if self._setpoint is None or not self.streaming:
+            raise NoSetpointError(
+                "start_offboard needs a streamed setpoint: call set_setpoint first"
+            )
+        await self._wait_primed(min_sent)
+        if not self.streaming:
+            raise NoSetpointError("setpoint streaming stopped before OFFBOARD was requested")
 
     async def _wait_for(self, predicate: Callable[[], bool], timeout_s: float) -> None:
         """Wait (on received messages) until ``predicate()``; TimeoutError after ``timeout_s``."""

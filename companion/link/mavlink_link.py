@@ -33,7 +33,6 @@ from companion.link.errors import (
     ConnectTimeoutError,
     LinkClosedError,
     LinkError,
-    NoSetpointError,
 )
 from companion.link.gcs import named_value_float_message, statustext_messages
 from companion.link.interface import CommandHandler, SentSetpoint, SetpointListener
@@ -572,13 +571,7 @@ class MavlinkLink(TelemetryWaits):
 
     async def start_offboard(self) -> None:
         """OFFBOARD once ``offboard_prime_s`` (autopilot s) of setpoints have been streamed."""
-        if self._setpoint is None or not self.streaming:
-            raise NoSetpointError(
-                "start_offboard needs a streamed setpoint: call set_setpoint first"
-            )
-        await self._wait_primed(2)
-        if not self.streaming:
-            raise NoSetpointError("setpoint streaming stopped before OFFBOARD was requested")
+        await self._prime_offboard(2)
         copter = arducopter(self.modes)
         if copter is None:
             await self.set_mode(FlightMode.OFFBOARD)

@@ -679,13 +679,7 @@ class MavsdkLink(TelemetryWaits):
 
     async def start_offboard(self) -> None:
         """OFFBOARD once ``offboard_prime_s`` (autopilot s) of setpoints have been streamed."""
-        if self._setpoint is None:
-            raise NoSetpointError(
-                "start_offboard needs a streamed setpoint: call set_setpoint first"
-            )
-        await self._wait_primed(1)
-        if self._setpoint is None:
-            raise NoSetpointError("setpoint streaming stopped before OFFBOARD was requested")
+        await self._prime_offboard(1)
         await self.set_mode(FlightMode.OFFBOARD)
 
     # ------------------------------------------------------------------ GCS helpers
