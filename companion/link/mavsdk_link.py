@@ -45,6 +45,11 @@ Where the two backends differ, and why (measured against the bundled SITL):
 
 Every MAVSDK call runs in an executor thread (``mavsdk.asyncio``) under a local timeout; only
 the sender task touches the Offboard plugin, so it is never destroyed under a running call.
+
+This module starts and ends MAVSDK (with the .tlog relay) and sends the GCS messages; the rest
+of ``MavsdkLink`` is in its parts: telemetry (:mod:`companion.link.mavsdk_telemetry`),
+setpoints and the watchdog (:mod:`companion.link.mavsdk_offboard`), commands and modes
+(:mod:`companion.link.mavsdk_flight`).
 """
 
 from __future__ import annotations
@@ -54,45 +59,39 @@ import collections
 import contextlib
 import json
 import logging
-import math
 import time
-from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from companion.link.base import TelemetryWaits
 from companion.link.clock import AutopilotClock
-from companion.link.common import command_name, message_interval_us
 from companion.link.config import LinkConfig
 from companion.link.errors import (
-    CommandRejectedError,
     CommandTimeoutError,
     ConnectTimeoutError,
     LinkClosedError,
     LinkConfigError,
     LinkError,
-    NoSetpointError,
     ProfileMismatchError,
 )
 from companion.link.gcs import ascii_only, named_value_float_message, statustext_messages
 from companion.link.interface import SentSetpoint, SetpointListener
-from companion.link.modes import AutoModes, FlightMode, modes_for
-from companion.link.setpoints import AttitudeSetpoint, Setpoint, hold_like
-from companion.link.state import AttitudeSink, StatusText, TelemetryDecoder, VehicleState
+from companion.link.mavsdk_flight import ActionCommands
+from companion.link.mavsdk_offboard import YAW_LEAD_S, OffboardStream, euler_from_quat, level_thrust
+from companion.link.mavsdk_telemetry import TelemetrySubscriptions
+from companion.link.modes import modes_for
+from companion.link.setpoints import Setpoint
+from companion.link.state import AttitudeSink, TelemetryDecoder, VehicleState
 from companion.link.tlog import TlogWriter
 from companion.link.udp_relay import UdpTlogRelay
 from companion.link.url import SerialUrl, TcpUrl, UdpUrl
-from companion.rotations import roll_pitch_of, yaw_of
+
+# The setpoint geometry moved to mavsdk_offboard; callers still import it from here.
+__all__ = ["YAW_LEAD_S", "MavsdkLink", "euler_from_quat", "level_thrust", "mavsdk_url"]
 
 log = logging.getLogger("companion.link")
 sdk_log = logging.getLogger("companion.link.mavsdk")
 
-# s: a velocity setpoint's yaw rate r becomes a yaw target r * YAW_LEAD_S ahead of the heading;
-# PX4's yaw P (MC_YAW_P, 2.8 by default and in the SITL) turns that error into a rate of about r.
-YAW_LEAD_S = 0.35
-WATCHDOG_CHECKS = 4  # watchdog checks per watchdog_s
 TLOG_FLUSH_S = 1.0  # local s between flushes of the relay's .tlog
 OUTBOX = 64  # messages queued for mavlink_direct before new ones are dropped (logged)
 ARDUCOPTER_REFUSAL = (
@@ -115,37 +114,6 @@ def mavsdk_url(cfg: LinkConfig) -> str:
     raise LinkConfigError(f"link url '{cfg.url}' has no MAVSDK equivalent")  # pragma: no cover
 
 
-def euler_from_quat(q: tuple[float, float, float, float]) -> tuple[float, float, float]:
-    """(roll, pitch, yaw) in rad (ZYX) of ``q`` (w, x, y, z; body FRD -> NED)."""
-    roll, pitch = roll_pitch_of(q)
-    return roll, pitch, yaw_of(q)
-
-
-def level_thrust(sp: AttitudeSetpoint) -> float:
-    """The thrust (0..1) that keeps ``sp``'s vertical thrust once levelled: thrust cos(tilt)."""
-    roll, pitch, _ = euler_from_quat(sp.q)
-    return min(1.0, max(0.0, sp.thrust * math.cos(roll) * math.cos(pitch)))
-
-
-@dataclass(frozen=True)
-class _Msg:
-    """A MAVLink message as :class:`TelemetryDecoder` reads it (pymavlink's attribute style)."""
-
-    kind: str
-    fields: dict[str, Any]
-
-    def get_type(self) -> str:
-        return self.kind
-
-    def __getattr__(self, name: str) -> Any:
-        if name == "fields":  # not set yet (copy, pickle): no recursion
-            raise AttributeError(name)
-        try:
-            return self.fields[name]
-        except KeyError:
-            raise AttributeError(name) from None
-
-
 def _install_log_bridge() -> None:
     """MAVSDK's own log lines go to Python logging (``companion.link.mavsdk``), not stdout."""
     from mavsdk.logging import LogLevel, log_subscribe
@@ -164,7 +132,7 @@ def _install_log_bridge() -> None:
     log_subscribe(bridge)
 
 
-class MavsdkLink(TelemetryWaits):
+class MavsdkLink(ActionCommands, OffboardStream, TelemetrySubscriptions):
     """:class:`VehicleLink` on MAVSDK 4 (see the module docstring for what differs).
 
     ``hover_thrust`` (0..1) is the thrust of the watchdog's level hold for attitude
@@ -221,11 +189,6 @@ class MavsdkLink(TelemetryWaits):
         self.send_failures = 0
         self._opened = False
         self._closed = False
-
-    # ------------------------------------------------------------------ properties
-    @property
-    def streaming(self) -> bool:
-        return self._setpoint is not None
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -356,331 +319,9 @@ class MavsdkLink(TelemetryWaits):
         if self._relay is not None:
             self._relay.close()  # after MAVSDK: its last packets are in the log too
 
-    # ------------------------------------------------------------------ telemetry
-    def _mine(self, system_id: int, component_id: int) -> bool:
-        if (system_id, component_id) == (self.cfg.target_system, self.cfg.target_component):
-            return True
-        self._state.counters.ignored_sources[(system_id, component_id)] += 1
-        return False
-
-    def _received(self) -> float:
-        now = time.monotonic()
-        self._state.counters.messages += 1
-        self._state.last_telemetry_local_s = now
-        self._changed.set()
-        return now
-
-    async def _heartbeats(self) -> None:
-        async for m in self._direct.subscribe_message("HEARTBEAT"):
-            if not self._mine(m.system_id, m.component_id):
-                continue
-            try:
-                fields = json.loads(m.fields_json)
-                self._select_modes(int(fields["autopilot"]))
-                self._decoder.handle(_Msg("HEARTBEAT", fields), self._received())
-            except (ValueError, KeyError, TypeError):
-                self._state.counters.bad_data += 1
-
-    def _select_modes(self, autopilot: int) -> None:
-        """Note an ArduPilot HEARTBEAT (refused at connect); ``auto`` follows the field."""
-        if autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA:
-            self._ardupilot_seen = True
-        if isinstance(self.modes, AutoModes):
-            self.modes.select(autopilot)
-
-    async def _attitudes(self) -> None:
-        async for q in self._telemetry.subscribe_attitude_quaternion():
-            # timestamp_us is the autopilot's time_boot_ms * 1000: the same stamp as on pymavlink.
-            fields = {"time_boot_ms": int(q.timestamp_us) // 1000, "q1": q.w, "q2": q.x}
-            fields.update({"q3": q.y, "q4": q.z})
-            self._decoder.handle(_Msg("ATTITUDE_QUATERNION", fields), self._received())
-
-    async def _positions(self) -> None:
-        async for pv in self._telemetry.subscribe_position_velocity_ned():
-            now = self._received()
-            v = (pv.velocity.north_m_s, pv.velocity.east_m_s, pv.velocity.down_m_s)
-            if not all(math.isfinite(c) for c in v):
-                continue
-            s = self._state
-            p = pv.position
-            s.position_ned = (float(p.north_m), float(p.east_m), float(p.down_m))
-            v_ned = (float(v[0]), float(v[1]), float(v[2]))
-            # MAVSDK gives no stamp here: the clock's estimate at receipt
-            s.record_velocity(v_ned, self.autopilot_time_us(now), now)
-
-    async def _landed_states(self) -> None:
-        async for landed in self._telemetry.subscribe_landed_state():
-            self._received()
-            self._state.landed_state = int(landed)  # MAVSDK's LandedState = MAV_LANDED_STATE
-
-    async def _statustexts(self) -> None:
-        async for st in self._telemetry.subscribe_status_text():
-            # MAVSDK's StatusTextType counts up from DEBUG; MAV_SEVERITY counts down to it.
-            severity = 7 - int(st.type)
-            self._state.statustexts.append(StatusText(severity, str(st.text), self._received()))
-
-    async def _homes(self) -> None:
-        async for home in self._telemetry.subscribe_home():
-            if math.isfinite(home.absolute_altitude_m):
-                self._state.home_amsl_m = float(home.absolute_altitude_m)
-
-    # ------------------------------------------------------------------ setpoints
-    def set_setpoint(self, sp: Setpoint, immediate: bool = True) -> None:
-        """Replace the streamed setpoint; MAVSDK sends it at once and then every 50 ms (wall)
-        by itself, so ``immediate`` makes no difference on this backend."""
-        if self._closed or not self._opened or self._sender_task is None:
-            raise LinkClosedError("link is not open")
-        if self._setpoint is None:
-            self.stream_started_us = self.autopilot_time_us()
-        self._setpoint = sp
-        self._setpoint_us = self.autopilot_time_us()
-        self._held = False
-        self._queue_setpoint(sp)
-
-    def _queue_setpoint(self, sp: Setpoint) -> None:
-        if self._ops and self._ops[-1][0] == "setpoint":
-            self._ops[-1] = ("setpoint", sp)  # not sent yet: the newer one replaces it
-        else:
-            self._ops.append(("setpoint", sp))
-        self._wake.set()
-
-    def stop_streaming(self) -> None:
-        """Forget the setpoint and end MAVSDK's re-sending (its Offboard plugin is destroyed
-        by the sender as soon as no call of it runs, i.e. at once or after the running one)."""
-        self._setpoint = None
-        self._setpoint_us = None
-        self.stream_started_us = None
-        self._held = False
-        self._ops = collections.deque(op for op in self._ops if op[0] != "setpoint")
-        if self._sender_task is not None:
-            self._ops.append(("retire", None))
-            self._wake.set()
-
-    def _mavsdk_setpoint(self, sp: Setpoint) -> tuple[str, Any]:
-        """The Offboard method and argument for ``sp`` (see the module docstring)."""
-        from mavsdk.asyncio.plugins.offboard import Attitude, VelocityNedYaw
-
-        if isinstance(sp, AttitudeSetpoint):
-            roll, pitch, yaw = euler_from_quat(sp.q)
-            att = Attitude(math.degrees(roll), math.degrees(pitch), math.degrees(yaw), sp.thrust)
-            return "set_attitude", att
-        att = self._state.attitude
-        heading = euler_from_quat(att.q)[2] if att is not None else 0.0
-        yaw = heading + sp.yaw_rate * YAW_LEAD_S
-        v = sp.v_ned
-        if sp.accel_ned is not None:  # the velocity error whose P term is that acceleration
-            gains = self.cfg.mavsdk_velocity_p
-            v = tuple(c + a / k for c, a, k in zip(v, sp.accel_ned, gains, strict=True))
-        return "set_velocity_ned", VelocityNedYaw(*v, math.degrees(yaw))
-
-    async def _sender(self) -> None:
-        """The only user of the Offboard plugin: setpoints, OFFBOARD start, retirement, in
-        the order they were asked for."""
-        from mavsdk.asyncio.plugins.offboard import OffboardAsync
-
-        while True:
-            if not self._ops:
-                self._wake.clear()
-                await self._wake.wait()
-                continue
-            kind, arg = self._ops.popleft()
-            if kind == "exit":
-                self._retire_offboard()
-                return
-            if kind == "retire":
-                self._retire_offboard()
-            elif kind == "setpoint":
-                if self._offboard is None:
-                    self._offboard = OffboardAsync(self._system)
-                method, value = self._mavsdk_setpoint(arg)
-                try:
-                    await self._call(method, getattr(self._offboard, method)(value), 2.0)
-                except Exception as exc:  # a failed send must not end the stream
-                    self.send_failures += 1
-                    log.warning("offboard %s failed: %s", method, exc)
-                    continue
-                self._record_sent(arg, self.autopilot_time_us())
-            elif kind == "start":
-                fut: asyncio.Future[None] = arg
-                try:
-                    if self._offboard is None:
-                        raise NoSetpointError("setpoint streaming stopped before OFFBOARD")
-                    await self._call("offboard.start", self._offboard.start())
-                except Exception as exc:
-                    if not fut.done():
-                        fut.set_exception(exc)
-                else:
-                    if not fut.done():
-                        fut.set_result(None)
-
-    def _retire_offboard(self) -> None:
-        if self._offboard is not None:
-            self._offboard.destroy()
-            self._offboard = None
-
-    async def _watchdog(self) -> None:
-        """Replace a setpoint the caller has not renewed for ``watchdog_s`` (autopilot time)
-        while OFFBOARD is active by its hold setpoint; once per stall."""
-        limit_us = self.cfg.watchdog_s * 1e6
-        while True:
-            await asyncio.sleep(self.clock.local_delay(self.cfg.watchdog_s / WATCHDOG_CHECKS))
-            sp, since = self._setpoint, self._setpoint_us
-            if sp is None or self._held or self._state.mode is not FlightMode.OFFBOARD:
-                continue
-            now = self.autopilot_time_us()
-            if since is None:  # set before the clock had a sample
-                self._setpoint_us = now
-                continue
-            if now is None or now - since < limit_us:
-                continue
-            hold = self._hold_for(sp)
-            self._held = True
-            if hold == sp:
-                continue  # already a hold (a hand-back waiting for its mode): nothing to replace
-            self.watchdog_holds += 1
-            log.warning(
-                "setpoint not renewed for %.2f s of autopilot time: streaming hold (%s)",
-                (now - since) / 1e6,
-                type(hold).__name__,
-            )
-            self._queue_setpoint(hold)
-
-    def _hold_for(self, sp: Setpoint) -> Setpoint:
-        att = self._state.attitude
-        yaw = euler_from_quat(att.q)[2] if att is not None else 0.0
-        if isinstance(sp, AttitudeSetpoint):
-            thrust = self.hover_thrust if self.hover_thrust is not None else level_thrust(sp)
-            return hold_like(sp, yaw, thrust)
-        return hold_like(sp, yaw, 0.0)
-
-    # ------------------------------------------------------------------ commands
     def _check_open(self) -> None:
         if self._closed or not self._opened or self._system is None:
             raise LinkClosedError("link is not open")
-
-    async def _run_action(self, command: int, name: str, call: Callable[[], Any]) -> None:
-        """Run one ``action`` call; its ActionError becomes a rejection or a timeout."""
-        from mavsdk.asyncio.plugins.action import ActionError, ActionResult
-
-        self._check_open()
-        try:
-            await self._call(name, call())
-        except ActionError as exc:
-            result = exc.result
-            if result == ActionResult.TIMEOUT:
-                raise CommandTimeoutError(
-                    command, name, self.cfg.command_retries + 1, self.cfg.command_timeout_s
-                ) from None
-            raise CommandRejectedError(command, name, int(result), result.name) from None
-
-    async def command(self, command: int, *params: float) -> int:
-        """COMMAND_LONG through ``mavlink_direct``; the MAV_RESULT of its final COMMAND_ACK."""
-        from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectError, MavlinkMessage
-
-        self._check_open()
-        if len(params) > 7:
-            raise ValueError(f"COMMAND_LONG has 7 parameters, got {len(params)}")
-        p = [float(v) for v in params] + [0.0] * (7 - len(params))
-        fields: dict[str, Any] = {
-            "target_system": self.cfg.target_system,
-            "target_component": self.cfg.target_component,
-            "command": command,
-            "confirmation": 0,
-        }
-        fields.update({f"param{i + 1}": v for i, v in enumerate(p)})
-        msg = MavlinkMessage(
-            "COMMAND_LONG",
-            self.cfg.source_system,
-            self.cfg.own_component,
-            self.cfg.target_system,
-            self.cfg.target_component,
-            json.dumps(fields),
-        )
-        name = command_name(command)
-        try:
-            ack = await self._call(name, self._direct.send_command(msg))
-        except MavlinkDirectError as exc:
-            raise CommandTimeoutError(
-                command, name, self.cfg.command_retries + 1, self.cfg.command_timeout_s
-            ) from exc
-        return int(json.loads(ack.fields_json)["result"])
-
-    async def arm(self) -> None:
-        """Arm; returns once the HEARTBEAT shows armed."""
-        await self._run_action(400, "MAV_CMD_COMPONENT_ARM_DISARM", self._action_api.arm)
-        await self._wait_armed(True)
-
-    async def disarm(self, force: bool = False) -> None:
-        """Disarm (``force``: MAVSDK's kill, i.e. even in the air); once the HEARTBEAT agrees."""
-        api = self._action_api
-        call = api.kill if force else api.disarm
-        await self._run_action(400, "MAV_CMD_COMPONENT_ARM_DISARM", call)
-        await self._wait_armed(False)
-
-    @property
-    def _action_api(self) -> Any:
-        self._check_open()
-        return self._action
-
-    async def takeoff(self, altitude_m: float | None = None) -> None:
-        """Take off to ``altitude_m`` above home (MAVSDK sets MIS_TAKEOFF_ALT first)."""
-        api = self._action_api
-        if altitude_m is not None:
-            await self._run_action(
-                22, "MAV_CMD_NAV_TAKEOFF", lambda: api.set_takeoff_altitude(float(altitude_m))
-            )
-        await self._run_action(22, "MAV_CMD_NAV_TAKEOFF", api.takeoff)
-        # As in the pymavlink link: the mode shown after the ACK is the armed one until the
-        # next HEARTBEAT.
-        await self._heartbeat_after(time.monotonic(), "NAV_TAKEOFF")
-
-    async def land(self) -> None:
-        await self._run_action(21, "MAV_CMD_NAV_LAND", self._action_api.land)
-
-    async def hold(self) -> None:
-        await self._run_action(176, "MAV_CMD_DO_SET_MODE", self._action_api.hold)
-        await self.wait_mode(FlightMode.HOLD, self.cfg.mode_timeout_s)
-
-    async def set_mode(self, mode: FlightMode, wait: bool = True) -> None:
-        """Request ``mode`` (OFFBOARD through MAVSDK's offboard.start, so MAVSDK knows it)."""
-        if mode is FlightMode.OFFBOARD:
-            await self._start_offboard_now()
-        else:
-            result = await self.command(
-                mavlink.MAV_CMD_DO_SET_MODE, *self.modes.set_mode_params(mode)
-            )
-            if result != mavlink.MAV_RESULT_ACCEPTED:
-                raise CommandRejectedError(
-                    mavlink.MAV_CMD_DO_SET_MODE, "MAV_CMD_DO_SET_MODE", result, f"result {result}"
-                )
-        if wait:
-            await self.wait_mode(mode, self.cfg.mode_timeout_s)
-
-    async def set_message_interval(self, msg_id: int, rate_hz: float) -> int:
-        """MAV_CMD_SET_MESSAGE_INTERVAL at ``rate_hz`` (autopilot clock; 0 stops the stream)."""
-        interval_us = message_interval_us(rate_hz)
-        return await self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id), interval_us)
-
-    async def _start_offboard_now(self) -> None:
-        self._check_open()
-        fut: asyncio.Future[None] = asyncio.get_running_loop().create_future()
-        self._ops.append(("start", fut))
-        self._wake.set()
-        try:
-            await fut
-        except Exception as exc:
-            from mavsdk.asyncio.plugins.offboard import OffboardError
-
-            if isinstance(exc, OffboardError):
-                raise CommandRejectedError(
-                    176, "offboard.start", int(exc.result), exc.result.name
-                ) from None
-            raise
-
-    async def start_offboard(self) -> None:
-        """OFFBOARD once ``offboard_prime_s`` (autopilot s) of setpoints have been streamed."""
-        await self._prime_offboard(1)
-        await self.set_mode(FlightMode.OFFBOARD)
 
     # ------------------------------------------------------------------ GCS helpers
     def _send_direct(self, *msgs: Any) -> None:
