@@ -1,8 +1,9 @@
 """What every backend of :class:`VehicleLink` does the same way: waiting on telemetry, owning
 its tasks, and the bookkeeping around commands and setpoints that does not touch the wire.
 
-A backend keeps a :class:`VehicleState` in ``_state``, sets the ``_changed`` event on every
-telemetry update, and has an :class:`AutopilotClock` in ``clock``.
+A backend builds on :class:`TelemetryWaits` (which makes the :class:`VehicleState`, the
+:class:`AutopilotClock` and the decoder feeding them), sets the ``_changed`` event on every
+telemetry update, and hands each decoded message to ``_decoder``.
 """
 
 from __future__ import annotations
@@ -27,32 +28,38 @@ from companion.link.errors import (
     NoSetpointError,
 )
 from companion.link.interface import SentSetpoint, SetpointListener, VehicleLink
-from companion.link.modes import FlightMode
+from companion.link.modes import FlightMode, modes_for
 from companion.link.setpoints import Setpoint
-from companion.link.state import AttitudeSink, VehicleState
+from companion.link.state import AttitudeSink, TelemetryDecoder, VehicleState
 
 log = logging.getLogger("companion.link")
 
 
 class TelemetryWaits(VehicleLink):
     """The clock, health, sinks, owned tasks, waits on the live state and the sent-setpoint
-    record: concrete for every backend (which sets ``cfg``, ``_state``, ``_changed``, ``clock``,
-    ``_sinks``, ``_tasks``, ``_setpoint_listeners``, ``setpoints_sent``, ``last_sent``,
-    ``stream_started_us``, ``_setpoint``, and has ``streaming`` and ``set_message_interval``)."""
+    record: concrete for every backend (which has ``streaming`` and ``set_message_interval``)."""
 
-    cfg: LinkConfig
-    _state: VehicleState
-    _changed: asyncio.Event
-    clock: AutopilotClock
-    _sinks: list[AttitudeSink]
-    _tasks: set[asyncio.Task[Any]]
-    _setpoint_listeners: list[SetpointListener]
-    setpoints_sent: int
-    last_sent: SentSetpoint | None
-    stream_started_us: int | None
-    _setpoint: Setpoint | None
     streaming: bool
     set_message_interval: Callable[[int, float], Awaitable[int]]
+
+    def __init__(self, cfg: LinkConfig, attitude_sinks: list[AttitudeSink] | None) -> None:
+        self.cfg = cfg
+        self.modes = modes_for(cfg.autopilot, cfg.arducopter_hold)
+        self.clock = AutopilotClock()
+        self._state = VehicleState()
+        self._sinks: list[AttitudeSink] = list(attitude_sinks or [])
+        self._decoder = TelemetryDecoder(
+            self._state, self.clock, self.modes, self._sinks, self._mode_changed
+        )
+        self._tasks: set[asyncio.Task[Any]] = set()
+        self._changed = asyncio.Event()
+        self._setpoint: Setpoint | None = None  # the caller's latest (None: not streaming)
+        self._setpoint_listeners: list[SetpointListener] = []
+        self.setpoints_sent = 0
+        self.last_sent: SentSetpoint | None = None
+        self.stream_started_us: int | None = None
+        self._opened = False
+        self._closed = False
 
     @property
     def state(self) -> VehicleState:

@@ -20,7 +20,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from companion.link import arducopter as ac
 from companion.link.errors import LinkError
 from companion.link.mavlink_command import CommandExchange
-from companion.link.modes import AutopilotModes, FlightMode, arducopter
+from companion.link.modes import FlightMode, arducopter
 from companion.link.setpoints import AttitudeSetpoint
 
 log = logging.getLogger("companion.link")
@@ -29,7 +29,6 @@ log = logging.getLogger("companion.link")
 class FlightCommands(CommandExchange):
     """Flight commands on :class:`CommandExchange`; ``MavlinkLink`` sets the attributes below."""
 
-    modes: AutopilotModes
     # ArduCopter: GUID_OPTIONS bit 3 confirmed set (None: not ArduCopter or not tried)
     thrust_is_thrust: bool | None
     # ArduCopter: a GUIDED mode we asked for is on, so the setpoint kind picks the mode

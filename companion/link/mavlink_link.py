@@ -26,7 +26,6 @@ from typing import Any
 from pymavlink.dialects.v20 import common as mavlink
 
 from companion.link import arducopter as ac
-from companion.link.clock import AutopilotClock
 from companion.link.common import command_name, result_name
 from companion.link.config import LinkConfig
 from companion.link.errors import (
@@ -35,13 +34,12 @@ from companion.link.errors import (
     LinkClosedError,
 )
 from companion.link.gcs import named_value_float_message, statustext_messages
-from companion.link.interface import CommandHandler, SentSetpoint, SetpointListener
+from companion.link.interface import CommandHandler
 from companion.link.mavlink_flight import FlightCommands
 from companion.link.mavlink_stream import SetpointStream
-from companion.link.modes import AutoModes, arducopter, modes_for
-from companion.link.setpoints import Setpoint
+from companion.link.modes import AutoModes, arducopter
 from companion.link.signing import enable_signing, read_signing_key
-from companion.link.state import AttitudeSink, TelemetryDecoder, VehicleState
+from companion.link.state import AttitudeSink
 from companion.link.tlog import TlogWriter
 from companion.link.transport import Address, Transport, make_transport
 
@@ -69,14 +67,7 @@ class MavlinkLink(FlightCommands, SetpointStream):
         attitude_sinks: list[AttitudeSink] | None = None,
         transport: Transport | None = None,
     ) -> None:
-        self.cfg = cfg
-        self.modes = modes_for(cfg.autopilot, cfg.arducopter_hold)
-        self.clock = AutopilotClock()
-        self._state = VehicleState()
-        self._sinks: list[AttitudeSink] = list(attitude_sinks or [])
-        self._decoder = TelemetryDecoder(
-            self._state, self.clock, self.modes, self._sinks, self._mode_changed
-        )
+        super().__init__(cfg, attitude_sinks)
         self._transport = transport or make_transport(cfg.parsed_url)
         self._tx = mavlink.MAVLink(
             _Sink(self._write), srcSystem=cfg.source_system, srcComponent=cfg.own_component
@@ -90,14 +81,8 @@ class MavlinkLink(FlightCommands, SetpointStream):
             enable_signing(self._tx, key, cfg.signing_link_id)
             enable_signing(self._rx, key, cfg.signing_link_id, cfg.accept_unsigned)
         self._tlog = TlogWriter(cfg.tlog_path) if cfg.tlog_path else None
-        self._tasks: set[asyncio.Task[Any]] = set()
         self._stream_task: asyncio.Task[None] | None = None
-        self._setpoint: Setpoint | None = None
-        self._setpoint_listeners: list[SetpointListener] = []
         self._command_handler: CommandHandler | None = None
-        self.setpoints_sent = 0
-        self.last_sent: SentSetpoint | None = None
-        self.stream_started_us: int | None = None
         self._acks: dict[int, list[asyncio.Future[int]]] = defaultdict(list)
         self._command_locks: dict[int, asyncio.Lock] = defaultdict(asyncio.Lock)
         self._timesync_sent: dict[int, float] = {}
@@ -110,10 +95,7 @@ class MavlinkLink(FlightCommands, SetpointStream):
         # ArduCopter: a GUIDED mode we asked for is on, so the setpoint kind picks the mode
         self._guided_engaged = False
         self._guided_switch: asyncio.Task[None] | None = None
-        self._changed = asyncio.Event()
         self._kick = asyncio.Event()
-        self._opened = False
-        self._closed = False
 
     # ------------------------------------------------------------------ properties
     @property

@@ -16,7 +16,7 @@ from typing import Any
 from companion.link import arducopter as ac
 from companion.link.base import TelemetryWaits
 from companion.link.errors import LinkClosedError
-from companion.link.modes import AutopilotModes, arducopter
+from companion.link.modes import arducopter
 from companion.link.setpoints import (
     ATTITUDE_ONLY_TYPE_MASK,
     ATTITUDE_TYPE_MASK,
@@ -29,12 +29,9 @@ from companion.link.setpoints import (
 class SetpointStream(TelemetryWaits):
     """The stream task and what it sends; ``MavlinkLink`` sets the attributes named here."""
 
-    modes: AutopilotModes
     _tx: Any
     _send: Callable[[Any], None]
     _follow_setpoint_kind: Callable[[], None]
-    _opened: bool
-    _closed: bool
     _stream_task: asyncio.Task[None] | None
     _kick: asyncio.Event
     _line: ac.VelocityLine | None

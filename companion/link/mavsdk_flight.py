@@ -18,13 +18,12 @@ from pymavlink.dialects.v20 import common as mavlink
 from companion.link.base import TelemetryWaits
 from companion.link.common import command_name, message_interval_us
 from companion.link.errors import CommandRejectedError, CommandTimeoutError
-from companion.link.modes import AutopilotModes, FlightMode
+from companion.link.modes import FlightMode
 
 
 class ActionCommands(TelemetryWaits):
     """Commands on MAVSDK's plugins; ``MavsdkLink`` sets the attributes named here."""
 
-    modes: AutopilotModes
     _action: Any  # MAVSDK's ActionAsync
     _direct: Any  # MAVSDK's MavlinkDirectAsync
     _call: Callable[..., Any]

@@ -64,7 +64,6 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from companion.link.clock import AutopilotClock
 from companion.link.config import LinkConfig
 from companion.link.errors import (
     CommandTimeoutError,
@@ -75,13 +74,10 @@ from companion.link.errors import (
     ProfileMismatchError,
 )
 from companion.link.gcs import ascii_only, named_value_float_message, statustext_messages
-from companion.link.interface import SentSetpoint, SetpointListener
 from companion.link.mavsdk_flight import ActionCommands
 from companion.link.mavsdk_offboard import YAW_LEAD_S, OffboardStream, euler_from_quat, level_thrust
 from companion.link.mavsdk_telemetry import TelemetrySubscriptions
-from companion.link.modes import modes_for
-from companion.link.setpoints import Setpoint
-from companion.link.state import AttitudeSink, TelemetryDecoder, VehicleState
+from companion.link.state import AttitudeSink
 from companion.link.tlog import TlogWriter
 from companion.link.udp_relay import UdpTlogRelay
 from companion.link.url import SerialUrl, TcpUrl, UdpUrl
@@ -149,20 +145,13 @@ class MavsdkLink(ActionCommands, OffboardStream, TelemetrySubscriptions):
             raise LinkConfigError(
                 "link.signing_key_file: the mavsdk backend cannot sign MAVLink 2 (MAVSDK 4)"
             )
-        self.cfg = cfg
         self.url = mavsdk_url(cfg)
         if cfg.tlog_path is not None and not isinstance(cfg.parsed_url, UdpUrl):
             log.warning("link.tlog_path %s: no .tlog on a serial mavsdk link", cfg.tlog_path)
         self._relay: UdpTlogRelay | None = None
         self._ardupilot_seen = False  # a HEARTBEAT of the autopilot named ArduPilot
-        self.modes = modes_for(cfg.autopilot, cfg.arducopter_hold)
-        self.clock = AutopilotClock()
+        super().__init__(cfg, attitude_sinks)
         self.hover_thrust = hover_thrust
-        self._state = VehicleState()
-        self._sinks: list[AttitudeSink] = list(attitude_sinks or [])
-        self._decoder = TelemetryDecoder(
-            self._state, self.clock, self.modes, self._sinks, self._mode_changed
-        )
         self._encoder = mavlink.MAVLink(
             None, srcSystem=cfg.source_system, srcComponent=cfg.own_component
         )
@@ -172,23 +161,14 @@ class MavsdkLink(ActionCommands, OffboardStream, TelemetrySubscriptions):
         self._telemetry: Any = None
         self._direct: Any = None
         self._offboard: Any = None  # owned by the sender task only
-        self._tasks: set[asyncio.Task[Any]] = set()
         self._outbox: asyncio.Queue[Any] = asyncio.Queue(OUTBOX)
         self._sender_task: asyncio.Task[None] | None = None
         self._ops: collections.deque[tuple[str, Any]] = collections.deque()
         self._wake = asyncio.Event()
-        self._changed = asyncio.Event()
-        self._setpoint: Setpoint | None = None  # the caller's latest (None: not streaming)
         self._setpoint_us: int | None = None  # autopilot time of the caller's latest
         self._held = False  # the watchdog replaced the caller's setpoint
-        self._setpoint_listeners: list[SetpointListener] = []
-        self.setpoints_sent = 0
-        self.last_sent: SentSetpoint | None = None
-        self.stream_started_us: int | None = None
         self.watchdog_holds = 0
         self.send_failures = 0
-        self._opened = False
-        self._closed = False
 
     # ------------------------------------------------------------------ lifecycle
 

@@ -56,8 +56,6 @@ class OffboardStream(TelemetryWaits):
     _wake: asyncio.Event
     _setpoint_us: int | None
     _held: bool
-    _opened: bool
-    _closed: bool
     _call: Callable[..., Any]
     _check_open: Callable[[], None]
 

@@ -18,8 +18,8 @@ from typing import Any
 from pymavlink.dialects.v20 import common as mavlink
 
 from companion.link.base import TelemetryWaits
-from companion.link.modes import AutoModes, AutopilotModes
-from companion.link.state import StatusText, TelemetryDecoder
+from companion.link.modes import AutoModes
+from companion.link.state import StatusText
 
 
 @dataclass(frozen=True)
@@ -44,8 +44,6 @@ class _Msg:
 class TelemetrySubscriptions(TelemetryWaits):
     """The subscription loops; ``MavsdkLink`` sets the attributes named here."""
 
-    modes: AutopilotModes
-    _decoder: TelemetryDecoder
     _telemetry: Any  # MAVSDK's TelemetryAsync
     _direct: Any  # MAVSDK's MavlinkDirectAsync
     _ardupilot_seen: bool
