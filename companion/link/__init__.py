@@ -1,6 +1,10 @@
 """The companion's link to its autopilot (MAVLink): telemetry, commands, setpoint stream.
 
-Program against :class:`VehicleLink`; :class:`MavlinkLink` is the pymavlink backend.
+Program against :class:`VehicleLink`; :class:`MavlinkLink` is the pymavlink backend
+(``mavlink_link`` and its parts ``mavlink_command``, ``mavlink_flight``, ``mavlink_stream``),
+``MavsdkLink`` the MAVSDK one (``mavsdk_link``, ``mavsdk_telemetry``, ``mavsdk_offboard``,
+``mavsdk_flight``; imported only by :func:`companion.link.factory.make_link`). What both do
+alike is in ``base`` (waits, tasks, setpoint record) and ``common`` (MAVLink names).
 """
 
 from companion.link.config import LinkConfig, load_link_config, with_instance

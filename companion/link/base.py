@@ -1,9 +1,9 @@
 """What every backend of :class:`VehicleLink` does the same way: waiting on telemetry, owning
-its tasks, and the bookkeeping around commands and setpoints that does not touch the wire.
+its tasks, and what surrounds commands and setpoints whichever way the backend sends them.
 
 A backend builds on :class:`TelemetryWaits` (which makes the :class:`VehicleState`, the
 :class:`AutopilotClock` and the decoder feeding them), sets the ``_changed`` event on every
-telemetry update, and hands each decoded message to ``_decoder``.
+telemetry update, and hands each received message to ``_decoder``.
 """
 
 from __future__ import annotations

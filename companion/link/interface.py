@@ -1,7 +1,8 @@
 """The vehicle link the rest of the companion programs against, whatever the backend.
 
-A backend (:class:`companion.link.mavlink_link.MavlinkLink` on pymavlink; later one on MAVSDK)
-implements :class:`VehicleLink`; autopilot-specific mode numbers live in a personality
+A backend (:class:`companion.link.mavlink_link.MavlinkLink` on pymavlink,
+:class:`companion.link.mavsdk_link.MavsdkLink` on MAVSDK) implements :class:`VehicleLink` on
+:class:`companion.link.base.TelemetryWaits`; autopilot-specific mode numbers live in a personality
 (:mod:`companion.link.modes`). Every coroutine here has a timeout and raises a
 :class:`~companion.link.errors.LinkError` subclass naming what failed.
 """
