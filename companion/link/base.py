@@ -1,7 +1,9 @@
-"""What every backend of :class:`VehicleLink` does the same way: waiting on telemetry.
+"""What every backend of :class:`VehicleLink` does the same way: waiting on telemetry, owning
+its tasks, and what surrounds commands and setpoints whichever way the backend sends them.
 
-A backend keeps a :class:`VehicleState` in ``_state``, sets the ``_changed`` event on every
-telemetry update, and has an :class:`AutopilotClock` in ``clock``.
+A backend builds on :class:`TelemetryWaits` (which makes the :class:`VehicleState`, the
+:class:`AutopilotClock` and the decoder feeding them), sets the ``_changed`` event on every
+telemetry update, and hands each received message to ``_decoder``.
 """
 
 from __future__ import annotations
@@ -11,31 +13,71 @@ import contextlib
 import logging
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from typing import Any
 
+from pymavlink.dialects.v20 import common as mavlink
+
 from companion.link.clock import AutopilotClock
+from companion.link.common import result_name
 from companion.link.config import LinkConfig
-from companion.link.errors import ConnectTimeoutError, LinkError, ModeTimeoutError
-from companion.link.interface import VehicleLink
-from companion.link.modes import FlightMode
-from companion.link.state import AttitudeSink, VehicleState
+from companion.link.errors import (
+    ConnectTimeoutError,
+    LinkError,
+    ModeTimeoutError,
+    NoSetpointError,
+)
+from companion.link.interface import SentSetpoint, SetpointListener, VehicleLink
+from companion.link.modes import FlightMode, modes_for
+from companion.link.setpoints import Setpoint
+from companion.link.state import AttitudeSink, TelemetryDecoder, VehicleState
 
 log = logging.getLogger("companion.link")
 
 
 class TelemetryWaits(VehicleLink):
-    """The clock, health, sinks, owned tasks and waits on the live state: concrete for every
-    backend (which sets ``cfg``, ``_state``, ``_changed``, ``clock``, ``_sinks``, ``_tasks``)."""
+    """The clock, health, sinks, owned tasks, waits on the live state and the sent-setpoint
+    record: concrete for every backend (which has ``streaming`` and ``set_message_interval``)."""
 
-    cfg: LinkConfig
-    _state: VehicleState
-    _changed: asyncio.Event
-    clock: AutopilotClock
-    _sinks: list[AttitudeSink]
-    _tasks: set[asyncio.Task[Any]]
-    setpoints_sent: int
-    stream_started_us: int | None
+    streaming: bool
+    set_message_interval: Callable[[int, float], Awaitable[int]]
+
+    def __init__(self, cfg: LinkConfig, attitude_sinks: list[AttitudeSink] | None) -> None:
+        self.cfg = cfg
+        self.modes = modes_for(cfg.autopilot, cfg.arducopter_hold)
+        self.clock = AutopilotClock()
+        self._state = VehicleState()
+        self._sinks: list[AttitudeSink] = list(attitude_sinks or [])
+        self._decoder = TelemetryDecoder(
+            self._state, self.clock, self.modes, self._sinks, self._mode_changed
+        )
+        self._tasks: set[asyncio.Task[Any]] = set()
+        self._changed = asyncio.Event()
+        self._setpoint: Setpoint | None = None  # the caller's latest (None: not streaming)
+        self._setpoint_listeners: list[SetpointListener] = []
+        self.setpoints_sent = 0
+        self.last_sent: SentSetpoint | None = None
+        self.stream_started_us: int | None = None
+        self._opened = False
+        self._closed = False
+
+    @property
+    def state(self) -> VehicleState:
+        return self._state
+
+    def add_setpoint_listener(self, listener: SetpointListener) -> None:
+        self._setpoint_listeners.append(listener)
+
+    def _record_sent(self, sp: Setpoint, ap_us: int | None) -> None:
+        """Count ``sp`` as sent now, stamped ``ap_us``, and tell every setpoint listener."""
+        self.setpoints_sent += 1
+        sent = SentSetpoint(sp, self.setpoints_sent, time.monotonic(), ap_us)
+        self.last_sent = sent
+        for listener in self._setpoint_listeners:
+            try:
+                listener(sent)
+            except Exception:  # a broken listener must not stop the stream
+                log.exception("setpoint listener failed")
 
     def autopilot_time_us(self, local_s: float | None = None) -> int | None:
         return self.clock.estimate(time.monotonic() if local_s is None else local_s)
@@ -59,6 +101,27 @@ class TelemetryWaits(VehicleLink):
         if not task.cancelled() and task.exception() is not None:
             log.error("link task %s failed: %r", task.get_name(), task.exception())
 
+    async def _end_tasks(self) -> None:
+        """Cancel every task the link owns and give them 1 s to wind down."""
+        tasks = list(self._tasks)
+        for task in tasks:
+            task.cancel()
+        if tasks:
+            await asyncio.wait(tasks, timeout=1.0)
+
+    async def _request_streams(self, tolerated: type[Exception]) -> None:
+        """SET_MESSAGE_INTERVAL for every stream of ``stream_rates_hz``. A ``tolerated`` error
+        or a refusal is logged, not fatal: telemetry health tells later whether it matters."""
+        for name, rate_hz in self.cfg.stream_rates_hz.items():
+            msg_id = getattr(mavlink, f"MAVLINK_MSG_ID_{name}")
+            try:
+                result = await self.set_message_interval(msg_id, rate_hz)
+            except tolerated as exc:
+                log.warning("stream %s: %s", name, exc)
+                continue
+            if result != mavlink.MAV_RESULT_ACCEPTED:
+                log.warning("stream %s at %g Hz refused: %s", name, rate_hz, result_name(result))
+
     async def _wait_primed(self, min_sent: int) -> None:
         """Until ``offboard_prime_s`` (autopilot s) of setpoints, and at least ``min_sent``,
         have been streamed; gives up quietly after twice that plus 1 s (the mode request then
@@ -74,6 +137,17 @@ class TelemetryWaits(VehicleLink):
 
         with contextlib.suppress(TimeoutError):
             await self._wait_for(primed, self.cfg.offboard_prime_s * 2 + 1.0)
+
+    async def _prime_offboard(self, min_sent: int) -> None:
+        """:meth:`_wait_primed` on a running stream; NoSetpointError if there is none before
+        or after (``stop_streaming`` meanwhile)."""
+        if self._setpoint is None or not self.streaming:
+            raise NoSetpointError(
+                "start_offboard needs a streamed setpoint: call set_setpoint first"
+            )
+        await self._wait_primed(min_sent)
+        if not self.streaming:
+            raise NoSetpointError("setpoint streaming stopped before OFFBOARD was requested")
 
     async def _wait_for(self, predicate: Callable[[], bool], timeout_s: float) -> None:
         """Wait (on received messages) until ``predicate()``; TimeoutError after ``timeout_s``."""
@@ -112,6 +186,16 @@ class TelemetryWaits(VehicleLink):
                 f" {s.last_heartbeat_local_s is not None}, attitude"
                 f" {s.last_attitude_local_s is not None}, velocity"
                 f" {s.last_velocity_local_s is not None})"
+            ) from None
+
+    async def _wait_armed(self, armed: bool) -> None:
+        # The ACK comes before the next HEARTBEAT: callers want the state to agree on return.
+        try:
+            await self._wait_for(lambda: self._state.armed is armed, self.cfg.mode_timeout_s)
+        except TimeoutError:
+            raise LinkError(
+                f"{'arm' if armed else 'disarm'} accepted but HEARTBEAT still shows"
+                f" {'disarmed' if armed else 'armed'} after {self.cfg.mode_timeout_s:g} s"
             ) from None
 
     async def wait_mode(self, mode: FlightMode, timeout_s: float) -> None:
