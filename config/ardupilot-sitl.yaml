@@ -144,10 +144,13 @@ supervisor:                       # times are seconds of the autopilot's clock
 
 servo:
   predict_latency: true
+  # `companion calibrate-lag` on ArduCopter SITL (scripts/fly_real.py --calibrate-lag): tilt
+  # mean delay 0.170 s (pure delay 0.002 s), T2 0.0054 s^2, thrust 0.005 s; the pure delay plus
+  # the solve's ~10 ms is the actuation delay.
   actuation_delay_s: 0.01
-  attitude_lag_s: 0.097           # CALIBRATE with `companion calibrate-lag`
-  attitude_lag_t2_s2: 0.0039
-  thrust_lag_s: 0.01
+  attitude_lag_s: 0.168
+  attitude_lag_t2_s2: 0.0054
+  thrust_lag_s: 0.002
   velocity_window_s: 0.0
   late_fraction: 0.5
   prepare_next_solve: true
