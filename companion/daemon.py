@@ -7,6 +7,11 @@ Three tasks, all owned and cancelled by :class:`Companion`:
 - the link's own tasks (heartbeat, setpoint stream, telemetry).
 Commands (arm, takeoff, OFFBOARD, hold, land) run as tasks too, so a slow ACK never stalls
 the loop, and the supervisor hears back through ``done()`` / ``failed()``.
+
+This module is the lifecycle, the control loop and the supervisor's actions; the frames task
+is :class:`companion.frame_feed.FrameFeedMixin`, the servo tick
+:class:`companion.servo_tick.ServoMixin` (both inherited by :class:`Companion`), and the run
+statistics :mod:`companion.run_stats`.
 """
 
 from __future__ import annotations
@@ -32,6 +37,7 @@ from companion.desired import desired_features
 from companion.estimation.disturbance import DisturbanceObserver
 from companion.estimation.velocity_aid import VelocityAid
 from companion.flight_log import FlightLog
+from companion.frame_feed import FrameFeedMixin
 from companion.link.config import with_instance
 from companion.link.errors import CommandRejectedError, LinkError, ProfileMismatchError
 from companion.link.factory import make_link
@@ -44,14 +50,7 @@ from companion.run_stats import LATENCY_STAGES, Stats
 from companion.servo import VerticalLag
 from companion.servo_tick import SERVO_STATES, SOLVE_BUDGET, ServoMixin
 from companion.supervisor.machine import Action, Observation, State, Supervisor
-from companion.vision.attitude import AttitudeLookupError
-from companion.vision.frame import (
-    Frame,
-    FrameDecodeError,
-    FrameSourceError,
-    FrameTimeoutError,
-    WireFrame,
-)
+from companion.vision.frame import FrameSourceError
 from companion.vision.pipeline import FeatureResult, VisionPipeline
 from companion.vision.sources import make_frame_source
 from companion.workers import DaemonExecutor
@@ -71,8 +70,6 @@ __all__ = [
 
 POLL_S = 0.002  # wall-clock poll of the autopilot clock between ticks
 EXIT_JOIN_S = 1.0  # wait at exit for a worker's running call (a solve or a detection: ms)
-UNDECODABLE = "undecodable"  # frames-rejected key of a frame that was not a JPEG
-ATTITUDE_WAIT_S = 0.05  # a frame waits this long (local s) for the attitude of its time
 
 
 def _offset_port(uri: str, n: int) -> str:
@@ -109,7 +106,7 @@ def transition_statustext(new: State, reason: str) -> tuple[int, str]:
     return severity, f"IBVS: {reason}"
 
 
-class Companion(ServoMixin):
+class Companion(FrameFeedMixin, ServoMixin):
     """One run of the companion against one vehicle."""
 
     def __init__(self, profile: Profile, instance: int = 0, log_dir: Path | None = None) -> None:
@@ -294,75 +291,6 @@ class Companion(ServoMixin):
             self._servo_mark = (time.monotonic(), time.process_time())
         with contextlib.suppress(Exception):
             self.link.send_statustext(*transition_statustext(new, reason))
-
-    # ------------------------------------------------------------------ frames
-    async def _frames(self, source: Any) -> None:
-        loop = asyncio.get_running_loop()
-        while True:
-            try:
-                frame = await anext(source)
-            except FrameTimeoutError:
-                continue  # no frame for a while: the supervisor sees the age grow
-            except StopAsyncIteration:
-                log.warning("frame source ended: no more frames")
-                return
-            except FrameSourceError as exc:
-                log.error("frame source ended: %s", exc)
-                return
-            received_us = self.link.autopilot_time_us()
-            st = self.stats
-            st.frames += 1
-            if self._last_frame_number is not None and frame.number > self._last_frame_number + 1:
-                st.frames_dropped += frame.number - self._last_frame_number - 1
-            self._last_frame_number = frame.number
-            await self._attitude_at(frame.capture_time_us)
-            try:
-                result = await loop.run_in_executor(self._vision_pool, self._features, frame)
-            except FrameDecodeError as exc:
-                log.warning("%s", exc)
-                st.rejected[UNDECODABLE] = st.rejected.get(UNDECODABLE, 0) + 1
-                continue
-            except FrameSourceError as exc:
-                log.error("frame source ended: %s", exc)
-                return
-            if result.ok:
-                st.frames_valid += 1
-                self._aid_update(result)
-                self._feature = result
-                self._feature_marks = (received_us, self.link.autopilot_time_us())
-                self._new_feature = True
-                self._feature_event.set()
-            else:
-                key = str(result.reason)
-                st.rejected[key] = st.rejected.get(key, 0) + 1
-
-    async def _attitude_at(self, t_us: int) -> None:
-        """Wait until the attitude telemetry reaches ``t_us``, while the autopilot's clock is
-        less than ATTITUDE_WAIT_S past it (and as long in local time): a camera that delivers a
-        frame before the autopilot's attitude of its capture time (a follower camera on the
-        simulator's truth, about 5 % of PX4 SIH's frames) would otherwise have it rejected as
-        newer than every attitude; an attitude stream that lags for good (MAVSDK's queues on a
-        busy host) is not waited for."""
-        wait_us = ATTITUDE_WAIT_S * 1e6
-        end = time.monotonic() + ATTITUDE_WAIT_S
-        while (att := self.link.state.attitude) is None or att.time_us < t_us:
-            now = self.link.autopilot_time_us()
-            if time.monotonic() >= end or now is None or now >= t_us + wait_us:
-                return  # the pipeline decides: held briefly, or rejected as too new
-            await asyncio.sleep(0.002)
-
-    def _aid_update(self, feat: FeatureResult) -> None:
-        """The frame's moments against the autopilot's velocity (:class:`VelocityAid`)."""
-        assert feat.s is not None
-        try:
-            yaw = yaw_of(tuple(self.pipeline.history.at(feat.capture_time_us)))
-        except AttitudeLookupError:
-            return
-        self._aid.update(feat.capture_time_us, feat.s, yaw, self.link.state.velocity_samples)
-
-    def _features(self, frame: Frame | WireFrame) -> FeatureResult:
-        """Decode (if the source did not) and process one frame: in the vision worker."""
-        return self.pipeline.process(frame.decoded())
 
     # ------------------------------------------------------------------ control
     async def _control(self) -> int:
