@@ -72,7 +72,7 @@ class ServoConfig:
     older); ``max_open_loop_s``: a plan's inputs are flown at most this long (s) past the
     measurement of the state it was solved from. A starved companion (frames or
     telemetry late, solves late) flies the plan while it is valid, then holds: a zero
-    velocity the autopilot's own loop keeps (:meth:`companion.daemon.Companion._hold`).
+    velocity the autopilot's own loop keeps (:meth:`companion.servo_tick.ServoMixin._hold`).
     """
 
     predict_latency: bool = True

@@ -8,7 +8,7 @@ frame's capture time. A flight gives about 60 such frames, so one flight's "p99"
 largest sample or two: the figures are taken over every frame of every flight pooled (the
 per-flight table shows the spread). CPU share is the companion's process CPU time over wall
 time while servoing (the largest of the flights). A second table splits the latency into the
-companion's stages (``LATENCY_STAGES`` of companion/daemon.py: camera, vision, wait, solve,
+companion's stages (``LATENCY_STAGES`` of companion/run_stats.py: camera, vision, wait, solve,
 send), pooled the same way.
 
 ``--compare KEY=VALUE`` (a dotted profile key, e.g. ``servo.prepare_next_solve=false``) flies

@@ -58,7 +58,7 @@ POSE_TOL_M = 0.05
 YAW_TOL_RAD = 0.05
 V_MAX = 0.5
 EDGE_PX = 20.0  # the whole target this far inside the image at the drawn start
-SOLVE_BUDGET = 0.9  # of delta: the companion's hard limit on a solve (companion.daemon)
+SOLVE_BUDGET = 0.9  # of delta: the companion's hard limit on a solve (companion.servo_tick)
 
 
 @dataclass(frozen=True)

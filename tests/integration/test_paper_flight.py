@@ -55,7 +55,7 @@ def test_paper_scenario_converges_inside_the_bounds(tmp_path: Path, mode: str):
     with (tmp_path / "flight.csv").open() as f:
         solved = sum(row["status"] == "solved" for row in csv.DictReader(f))
     assert solved >= 30 and c["prepared"] >= 0.8 * solved, (solved, c)
-    # Every frame's latency splits into its stages (companion/daemon.py LATENCY_STAGES).
+    # Every frame's latency splits into its stages (companion/run_stats.py LATENCY_STAGES).
     full = json.loads((tmp_path / "companion_summary.json").read_text())
     lat, stages = full["latency_ms_samples"], full["latency_stage_samples"]
     assert len(lat) >= 30 and all(len(v) == len(lat) for v in stages.values()), stages
