@@ -34,6 +34,9 @@ reads:
 
 Frames and units as the engine: NED m, m/s; quaternions body FRD -> NED; climb rates are
 positive up (m/s).
+
+About 500 lines: one class per list item above would scatter one autopilot's personality;
+the shaping and RC inputs already live in their own modules.
 """
 
 from __future__ import annotations

@@ -11,6 +11,10 @@ Frames: positions, velocities, accelerations NED (m, m/s, m/s^2), attitudes as q
 (w, x, y, z) rotating body FRD -> NED, body rates FRD (rad/s). Time t is simulation time (s).
 Commands return MAV_RESULT codes and report refusals through ``emit`` (STATUSTEXT) with PX4's
 wording where PX4 has one.
+
+About 600 lines: the mode machine, arming checks, takeoff/land/return, offboard and its loss
+failsafe act on one shared state and each other's transitions; the loops themselves live in
+their own modules (attitude_control, position_control, mixer, land_detector).
 """
 
 from __future__ import annotations
