@@ -66,17 +66,21 @@ def write_plots(results: list[dict[str, Any]], out: Path) -> list[str]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    names = []
+    names: list[str] = []
+
+    def save(fig: Any, ax: Any, title: str, name: str) -> None:
+        ax.set_title(title)
+        fig.tight_layout()
+        fig.savefig(out / name, dpi=100)
+        plt.close(fig)
+        names.append(name)
+
     conv = [r["t_converge_s"] for r in results if r.get("t_converge_s") is not None]
     fig, ax = plt.subplots(figsize=(6, 4))
     ax.hist(conv, bins=max(5, min(30, len(conv) // 2 or 1)), color="tab:blue")
     ax.set_xlabel("time to converge from servo start (s, sim)")
     ax.set_ylabel("flights")
-    ax.set_title("Convergence times")
-    fig.tight_layout()
-    fig.savefig(out / "convergence_hist.png", dpi=100)
-    plt.close(fig)
-    names.append("convergence_hist.png")
+    save(fig, ax, "Convergence times", "convergence_hist.png")
 
     colours = {
         "converged": "tab:green",
@@ -106,11 +110,7 @@ def write_plots(results: list[dict[str, Any]], out: Path) -> list[str]:
     ax.set_ylabel("initial north (m)")
     ax.set_aspect("equal")
     ax.legend(fontsize=7)
-    ax.set_title("Initial positions by outcome")
-    fig.tight_layout()
-    fig.savefig(out / "initial_poses.png", dpi=100)
-    plt.close(fig)
-    names.append("initial_poses.png")
+    save(fig, ax, "Initial positions by outcome", "initial_poses.png")
 
     judged = [r for r in results if "min_s_margin" in r]
     idx = [r["index"] for r in judged]
@@ -123,11 +123,7 @@ def write_plots(results: list[dict[str, Any]], out: Path) -> list[str]:
     ax.set_xlabel("flight")
     ax.set_ylabel("bound - |value|")
     ax.legend(fontsize=7)
-    ax.set_title("Smallest margins per flight (truth)")
-    fig.tight_layout()
-    fig.savefig(out / "margins.png", dpi=100)
-    plt.close(fig)
-    names.append("margins.png")
+    save(fig, ax, "Smallest margins per flight (truth)", "margins.png")
     return names
 
 
