@@ -366,6 +366,10 @@ class Companion(FrameFeedMixin, ServoMixin):
         obs = self._observation(now_us)
         action = self.supervisor.step(obs)
         row: dict[str, Any] = {"t": now_us / 1e6, "action": str(action)}
+        if action != Action.SERVO:
+            # The autopilot flies the supervisor's setpoint meanwhile, not the servo's last
+            # input: the gap to the servo's next input is no starved gap (_note_gap).
+            self._applied_us = None
         if action == Action.SERVO:
             await self._servo(now_us, row)
         elif action in (Action.STREAM_HOLD, Action.START_OFFBOARD):

@@ -98,6 +98,7 @@ class ServoMixin:
         st = self.link.state
         assert feat is not None and feat.s is not None and self.nmpc is not None
         if st.velocity_ned is None or st.attitude is None:
+            self._applied_us = None
             self.link.set_setpoint(self._hold_setpoint())
             return
         yaw = yaw_of(st.attitude.q)

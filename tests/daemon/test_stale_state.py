@@ -23,8 +23,14 @@ T0 = 50_000_000  # autopilot us
 
 def _companion(capture_latency_s: float = 0.0) -> Companion:
     p = load_profile(ROOT / "config" / "sitl.yaml")
+    # A solve is late only past 5 delta here: these tests are about the state's age, and a
+    # loaded host (a suite beside a CPU hog) turned a fresh state's solve late.
     servo = dataclasses.replace(
-        p.servo, predict_latency=False, prepare_next_solve=False, status_rate_hz=0.0
+        p.servo,
+        predict_latency=False,
+        prepare_next_solve=False,
+        status_rate_hz=0.0,
+        late_fraction=5.0,
     )
     source = dataclasses.replace(p.vision.source, capture_latency_s=capture_latency_s)
     vision = dataclasses.replace(p.vision, source=source)
@@ -133,3 +139,18 @@ def test_inputs_after_a_late_one_are_safe_to_hold_for_that_long_too() -> None:
     assert c.stats.input_gap_ms_max == pytest.approx(350.0)
     recovered = sent_after([delta] * 200)  # 20 s of inputs on time
     assert recovered == pytest.approx(on_time, rel=1e-3)
+
+
+def test_a_supervisor_hold_between_inputs_is_no_starved_gap() -> None:
+    """Target lost for 2 s (the supervisor's hold streamed meanwhile): the servo's next input
+    is clipped by servo.hold_safe_s alone, not by a 2 s gap."""
+    c = _companion()
+    hold_s = c.profile.servo.hold_safe_s
+    v_v = np.array([float(c.profile.control.bounds.v_max[0]) - 0.1, 0.0, 0.0])
+    push = np.array([float(c.nmpc.u_max[0]), 0.0, 0.0, 0.0])
+    c._note_gap(T0)
+    c.link.set_setpoint = lambda sp, immediate=True: None
+    c.link.autopilot_time_us = lambda local_s=None: T0 + 1_000_000
+    asyncio.run(c._tick(T0 + 1_000_000))  # not servoing: the supervisor's setpoint
+    c._note_gap(T0 + 2_000_000)
+    assert float(c._sent(push, 0.0, v_v)[0]) == pytest.approx(0.1 / hold_s)
