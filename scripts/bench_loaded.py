@@ -4,20 +4,21 @@
         [--settings none,hog1,hog2,quota50,quota30] [--out logs/loaded] [--rejudge]
 
 A companion computer is never idle (camera drivers, logging, other processes), and a
-Raspberry-Pi-class CPU is several times slower than a desktop's. Each setting flies the same seeded
-campaign (``scripts/campaign.py``): ``none`` as it is; ``hogN`` with N busy processes beside the
-flights (on 2 cores: 1 or 2 of them taken); ``quotaP`` with each companion in a CPU quota of P %
-of one CPU's real time (a cgroup: root). The campaign flies its SITL at ``SPEED`` times real
-time, and the companion's work per second of flight does not change with the speed: P % of real
-time is a cgroup quota of ``SPEED`` x P % of the wall clock (a 30 % quota at 2x starves it as a
-15 % quota would a real vehicle's companion). The hogs are not scaled: at 2x a busy core starves
-the companion twice as hard as it would in flight. The table gives per setting the flights,
-those that crossed a bound on the truth within w_bar (violations), the late solves, the ticks
-that found the solver still busy, the ticks whose state was too old to solve on and the holds
-(summed over the flights), the frames' age at the tick (p95) and the frame-to-setpoint latency
-(p99 of the flights' p99s). The last line is one JSON object: ``violations_loaded`` (over every
-setting but ``none``), and per setting. ``--rejudge`` judges the flights already in ``--out``
-again, flying none.
+Raspberry-Pi-class CPU is several times slower than a desktop's. Each setting flies the same
+seeded campaign (``scripts/campaign.py``): ``none`` as it is; ``hogN`` with N busy processes
+beside the flights (on 2 cores: 1 or 2 of them taken); ``quotaP`` with each companion in a CPU
+quota of P % of one CPU's real time (a cgroup: root). The campaign flies its SITL at ``SPEED``
+times real time, and the companion's work per second of flight does not change with the speed: P
+% of real time is a cgroup quota of ``SPEED`` x P % of the wall clock (a 30 % quota at 2x
+starves it as a 15 % quota would a real vehicle's companion). The hogs are not scaled: at 2x a
+busy core starves the companion twice as hard as it would in flight. Every setting runs the
+SITLs at niceness ``SITL_NICE`` (root): on a vehicle the load cannot slow the autopilot or the
+camera. The table gives per setting the flights, those that crossed a bound on the truth within
+w_bar (violations), the late solves, the ticks that found the solver still busy, the ticks whose
+state was too old to solve on and the holds (summed over the flights), the frames' age at the
+tick (p95) and the frame-to-setpoint latency (p99 of the flights' p99s). The last line is one
+JSON object: ``violations_loaded`` (over every setting but ``none``), and per setting.
+``--rejudge`` judges the flights already in ``--out`` again, flying none.
 """
 
 from __future__ import annotations
@@ -36,6 +37,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 SPEED = 2.0  # the campaign's SITL speed, campaign_fly.SPEED (a test keeps the two equal)
 QUOTAS = {"quota50": 0.5, "quota30": 0.3}  # of one CPU's real time
+# Every setting runs the SITLs at this niceness: the load is the companion's; the simulated
+# vehicle's autopilot and camera have processors of their own.
+SITL_NICE = -10
 SETTINGS = {
     "none": [],
     "hog1": ["--hogs", "1"],
@@ -80,7 +84,7 @@ def run_setting(name: str, args: argparse.Namespace) -> dict[str, Any]:
     cmd = [
         sys.executable, str(ROOT / "scripts" / "campaign.py"), "--flights", str(args.flights),
         "--seed", str(args.seed), "--jobs", str(args.jobs), "--out", str(out),
-        *(["--rejudge"] if args.rejudge else SETTINGS[name]),
+        *(["--rejudge"] if args.rejudge else [*SETTINGS[name], "--sitl-nice", str(SITL_NICE)]),
     ]  # fmt: skip
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, check=False)
     lines = proc.stdout.strip().splitlines()

@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import os
 import subprocess
 import sys
 import time
@@ -55,8 +56,18 @@ def main(argv: list[str] | None = None) -> int:
         help="run each companion in a CPU quota of this fraction of one CPU (cgroup, root)",
     )
     p.add_argument("--hogs", type=int, default=0, help="busy processes beside the flights")
+    p.add_argument(
+        "--sitl-nice",
+        type=int,
+        default=0,
+        help="the SITLs' niceness (below 0: root): a load meant for the companion leaves the "
+        "simulated vehicle, whose autopilot has its own processor, alone",
+    )
     args = p.parse_args(argv)
 
+    if args.sitl_nice < 0 and os.geteuid() != 0:
+        print("campaign: --sitl-nice below 0 needs root", file=sys.stderr)
+        return 2
     lim = limits_from_profile(args.profile, yaw_max_rad=args.yaw_max)
     if args.rejudge:
         t0 = time.monotonic()
@@ -79,7 +90,16 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as ex:
             futures = [
-                ex.submit(run_one, d, out, lim, pool, args.flight_timeout, args.companion_cpu_quota)
+                ex.submit(
+                    run_one,
+                    d,
+                    out,
+                    lim,
+                    pool,
+                    args.flight_timeout,
+                    args.companion_cpu_quota,
+                    args.sitl_nice,
+                )
                 for d in draws
             ]
             for fut in as_completed(futures):

@@ -107,6 +107,7 @@ def run_one(
     pool: InstancePool,
     timeout_s: float,
     cpu_quota: float | None = None,
+    sitl_nice: int = 0,
 ) -> dict[str, Any]:
     """Fly and judge one drawn flight; never raises (a crash is a failed flight)."""
     fdir = out / f"flight{draw.index:04d}"
@@ -123,6 +124,7 @@ def run_one(
             instance=n,
             during=hook if draw.faults else None,
             companion_cpu_quota=cpu_quota,
+            sitl_nice=sitl_nice,
         )
         result = judge_flight(res, draw, record, lim)
     except Exception as exc:  # a broken flight is a result, not the campaign's end

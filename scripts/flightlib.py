@@ -69,6 +69,11 @@ def terminate(proc: subprocess.Popen[str], timeout: float) -> bool:
     return True
 
 
+def _niceness(n: int) -> Any:
+    """A ``preexec_fn`` setting the child's niceness to ``n`` (None for 0: inherited)."""
+    return None if n == 0 else (lambda: os.nice(n))
+
+
 class _Proc:
     """A child process whose output is collected (and echoed if ``echo``) line by line."""
 
@@ -228,6 +233,7 @@ def fly(
     during: Any = None,
     camera_follow: tuple[str, ...] | None = None,
     companion_cpu_quota: float | None = None,
+    sitl_nice: int = 0,
 ) -> FlightResult:
     """Run one flight to the companion's exit (or ``timeout_s`` wall seconds) and judge it.
 
@@ -236,7 +242,9 @@ def fly(
     companion's logs.
 
     ``companion_cpu_quota``: the companion runs in a CPU quota of that fraction of one CPU
-    (:mod:`cpu_quota`, a cgroup: root only).
+    (:mod:`cpu_quota`, a cgroup: root only). ``sitl_nice``: the SITL's niceness (below 0:
+    root only), so that a load meant for the companion does not starve the simulated vehicle,
+    whose autopilot has a processor of its own.
 
     ``camera_follow``: the SITL runs ``--no-camera`` (its truth log in ``truth_sitl.csv``) and
     ``sitl camera ... --instance N`` with these arguments is the companion's camera; the flight
@@ -252,7 +260,7 @@ def fly(
         "--speed", str(speed), "--instance", str(n), "--truth-log", str(sitl_truth), *sitl_args,
         *extra,
     ]  # fmt: skip
-    sitl = _Proc("sitl", sitl_cmd, out_dir / "sitl.out", echo)
+    sitl = _Proc("sitl", sitl_cmd, out_dir / "sitl.out", echo, _niceness(sitl_nice))
     notes: list[str] = []
     if not sitl.ready.wait(30):
         sitl.stop()
