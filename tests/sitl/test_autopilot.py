@@ -6,6 +6,9 @@ motors -> RK4, at the profile's 250 Hz. Performance bounds the controllers must 
 - 30 deg yaw step: rise < 0.7 s, overshoot < 15 %;
 - 1 m/s velocity step: overshoot < 20 %, within 5 % after 6 s, altitude within 5 cm;
 - hold under the paper's disturbance (|w| <= 0.015 m/s^2): within 3 cm.
+
+About 800 lines: one file per module under test, and the autopilot is the SITL's largest
+(modes, arming, offboard and its failsafe, each closed through the physics).
 """
 
 from __future__ import annotations

@@ -1,4 +1,7 @@
-"""SITL camera: projection conventions, rendering accuracy, the UDP frame stream, MPEG-TS."""
+"""SITL camera: projection conventions, rendering accuracy, the UDP frame stream, MPEG-TS.
+
+About 650 lines: one file per module under test, covering the camera from its projection to
+the frames on the wire."""
 
 from __future__ import annotations
 
