@@ -278,3 +278,21 @@ def test_the_real_autopilot_table_sits_between_its_markers() -> None:
     assert text.count(start) == 1 and text.count(end) == 1
     table = text[text.index(start) : text.index(end)]
     assert "| autopilot | output | passed |" in table
+
+
+def test_the_readme_figure_is_one_companion_plot_draws() -> None:
+    """Named demo_<name> after a figure `companion plot` writes, at its size (6.4 in wide at
+    companion.plot.DPI): the demo's figure, copied, not one drawn by hand."""
+    import struct
+
+    from companion import plot
+
+    source = Path(plot.__file__).read_text()
+    for image in IMAGE.findall(_readme()):
+        name = Path(image).name
+        assert name.startswith("demo_"), image
+        assert f'"{name.removeprefix("demo_")}"' in source, f"companion plot writes no {name}"
+        head = (ROOT / image).read_bytes()[:24]
+        assert head[:8] == b"\x89PNG\r\n\x1a\n", image
+        width, _ = struct.unpack(">II", head[16:24])
+        assert width == round(6.4 * plot.DPI), (image, width)
