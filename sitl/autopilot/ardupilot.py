@@ -46,6 +46,7 @@ from collections.abc import Callable
 from enum import IntEnum
 
 from sitl.autopilot.ardupilot_inputs import (
+    HOVER_THROTTLE_PWM,
     IGNORE_ATTITUDE,
     IGNORE_BODY_RATES,
     RcThrottle,
@@ -263,9 +264,15 @@ class ArduCopterAutopilot(Autopilot):
     def start_airborne(
         self, t: float, position_ned: Vec3, yaw_rad: float, ground_z_ned: float = 0.0
     ) -> None:
-        """Flying, holding ``position_ned`` (NED m) at ``yaw_rad``, in LOITER."""
+        """Flying, holding ``position_ned`` (NED m) at ``yaw_rad``, in LOITER, the RC's
+        throttle stick at mid.
+
+        A vehicle that starts hovering is one a pilot flies: with the stick low (the default RC,
+        as on the ground) LOITER would sink it at PILOT_SPEED_DN before anything connected,
+        and a companion that starts a second late would find it on the ground."""
         super().start_airborne(t, position_ned, yaw_rad, ground_z_ned)
         self.copter_mode = CopterMode.LOITER
+        self.rc_throttle.default_pwm = HOVER_THROTTLE_PWM
 
     def _shaping_limits(self) -> ShapingLimits:
         return ShapingLimits(

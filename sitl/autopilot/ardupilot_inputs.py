@@ -31,6 +31,7 @@ IGNORE_BODY_RATES = IGNORE_ROLL_RATE | IGNORE_PITCH_RATE | IGNORE_YAW_RATE
 THROTTLE_PWM_MIN = 1000.0  # the SITL's RC3 range (ArduPilot SITL's defaults)
 THROTTLE_PWM_MAX = 2000.0
 DEFAULT_THROTTLE_PWM = 1000.0  # no stick input: throttle low, as ArduPilot SITL's RC
+HOVER_THROTTLE_PWM = 1500.0  # mid stick: a pilot holding a hover in LOITER / ALT_HOLD
 THROTTLE_MID = 500.0  # mid stick in ArduCopter's 0..1000 throttle units
 
 

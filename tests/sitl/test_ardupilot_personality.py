@@ -279,6 +279,26 @@ def test_guided_flies_the_acceleration_feed_forward_integrated(copter):
     assert abs(_pos(copter).vx) < 0.1
 
 
+def test_a_hovering_start_holds_its_height_in_loiter_with_no_stick_input():
+    """A scenario that starts in the air is a pilot's hover: LOITER keeps the height with no
+    RC override (the default RC's low stick landed the paper scenario in 3.5 s whenever the
+    companion took more than a second to connect)."""
+    with running_sitl(
+        "--no-camera", "--autopilot", "ardupilot", "--scenario", "paper", speed=SPEED
+    ) as sitl:
+        client = MavClient(sitl.api_port, sitl.system_id)
+        try:
+            client.wait_heartbeat()
+            _mode(client, LOITER)
+            z0 = _pos(client).z
+            _stream(client, 4.0, lambda: None)
+            last = _pos(client)
+            assert z0 < -1.0  # flying
+            assert abs(last.z - z0) < 0.1 and abs(last.vz) < 0.1
+        finally:
+            client.close()
+
+
 def test_loiter_follows_the_throttle_stick_and_brake_ignores_it(copter):
     """With no pilot input the SITL's RC holds the throttle low, as ArduPilot SITL's: LOITER
     descends; mid stick (an RC override) holds; BRAKE holds whatever the stick says."""
