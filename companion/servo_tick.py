@@ -102,29 +102,12 @@ class ServoMixin:
             self.link.set_setpoint(self._hold_setpoint())
             return
         yaw = yaw_of(st.attitude.q)
-        error = self._aid.error
         x_measured = state_vector(feat.s, self._velocity_ned(), yaw)
         x = x_measured.copy()
         cfg = self.profile
         if cfg.servo.predict_latency:
-            z = cfg.desired.height_m
             x[:4] = self._bridged_features(feat, yaw, now_us)
-            sv = cfg.servo
-            tpm = thrust_per_mass(self._last_sent)
-            a_now = measured_accel_v(st.attitude.q, yaw, tpm)
-            a_now[2] = self._vertical.at(now_us)
-            window_us = round(sv.velocity_window_s * 1e6)
-            mean = window_mean_velocity(st.velocity_samples, window_us) if window_us else None
-            if mean is not None:
-                v_mean, back_s = mean
-                x[4:] = rz(yaw).T @ (v_mean - error) + a_now * back_s
-            tau = np.array([sv.attitude_lag_s, sv.attitude_lag_s, sv.thrust_lag_s])
-            tau2 = np.array([sv.attitude_lag_t2_s2, sv.attitude_lag_t2_s2, 0.0])
-            recent = itertools.islice(reversed(st.attitude_samples), JERK_SAMPLES)
-            history = [(a.time_us, a.q) for a in recent][::-1]
-            jerk = horizontal_jerk_v(history, yaw, tpm)
-            v_age_s = (now_us - (st.velocity_time_us or now_us)) / 1e6
-            x = predict_settled(x, self._last_u, a_now, tau, 0.0, z, v_age_s, jerk, tau2)
+            x = self._settled(x, now_us, yaw)
         self._observe_disturbance(now_us, rz(yaw) @ x[4:7])
         if cfg.servo.predict_latency and cfg.servo.actuation_delay_s > 0:
             x = step_numpy(x, self._last_u, cfg.desired.height_m, cfg.servo.actuation_delay_s, 2)
@@ -305,9 +288,40 @@ class ServoMixin:
                 return
             yaw = yaw_of(st.attitude.q)
             x = state_vector(self._feature.s, self._velocity_ned(), yaw)
+            # The input is made safe to hold for the velocity the lag has still in store, as a
+            # tick's is: against the bare velocity a plan flown through busy ticks ran past
+            # the bound by what the tilt already held (0.72 m/s, two busy ticks beside two hogs).
+            t_k = t0_us + int(k * delta_us)
+            settled = self._settled(x, t_k, yaw) if self.profile.servo.predict_latency else x
             u = np.asarray(u_pred[k], dtype=float)
-            sent = self._apply_input(t0_us + int(k * delta_us), u, yaw, x[4:7])
+            sent = self._apply_input(t_k, u, yaw, settled[4:7])
             self.link.set_setpoint(self._setpoint(u, sent, x, yaw))
+
+    def _settled(self, x: np.ndarray, now_us: int, yaw: float) -> np.ndarray:
+        """``x`` (s, then v m/s in V, from the estimate less its measured error) in the inner
+        loops' settled coordinates at ``now_us`` (:func:`companion.servo.predict_settled`): the
+        velocity from the last ``servo.velocity_window_s``, brought up to now, plus what the
+        attitude and thrust lags still hold."""
+        st = self.link.state
+        sv = self.profile.servo
+        assert st.attitude is not None
+        x = np.array(x, dtype=float)
+        tpm = thrust_per_mass(self._last_sent)
+        a_now = measured_accel_v(st.attitude.q, yaw, tpm)
+        a_now[2] = self._vertical.at(now_us)
+        window_us = round(sv.velocity_window_s * 1e6)
+        mean = window_mean_velocity(st.velocity_samples, window_us) if window_us else None
+        if mean is not None:
+            v_mean, back_s = mean
+            x[4:] = rz(yaw).T @ (v_mean - self._aid.error) + a_now * back_s
+        tau = np.array([sv.attitude_lag_s, sv.attitude_lag_s, sv.thrust_lag_s])
+        tau2 = np.array([sv.attitude_lag_t2_s2, sv.attitude_lag_t2_s2, 0.0])
+        recent = itertools.islice(reversed(st.attitude_samples), JERK_SAMPLES)
+        history = [(a.time_us, a.q) for a in recent][::-1]
+        jerk = horizontal_jerk_v(history, yaw, tpm)
+        v_age_s = (now_us - (st.velocity_time_us or now_us)) / 1e6
+        z = self.profile.desired.height_m
+        return predict_settled(x, self._last_u, a_now, tau, 0.0, z, v_age_s, jerk, tau2)
 
     def _bridged_features(self, feat: FeatureResult, yaw_now: float, now_us: int) -> np.ndarray:
         """The frame's s brought from its capture time to ``now_us`` with the autopilot's

@@ -15,19 +15,20 @@ from companion.link.modes import modes_for
 from companion.link.setpoints import AttitudeSetpoint, VelocitySetpoint
 from companion.link.state import AttitudeSample
 from companion.profile import load_profile
+from companion.supervisor.machine import State
 from companion.vision.pipeline import FeatureResult
 
 ROOT = Path(__file__).resolve().parents[2]
 T0 = 50_000_000  # autopilot us
 
 
-def _companion(capture_latency_s: float = 0.0) -> Companion:
+def _companion(capture_latency_s: float = 0.0, predict_latency: bool = False) -> Companion:
     p = load_profile(ROOT / "config" / "sitl.yaml")
     # A solve is late only past 5 delta here: these tests are about the state's age, and a
     # loaded host (a suite beside a CPU hog) turned a fresh state's solve late.
     servo = dataclasses.replace(
         p.servo,
-        predict_latency=False,
+        predict_latency=predict_latency,
         prepare_next_solve=False,
         status_rate_hz=0.0,
         late_fraction=5.0,
@@ -154,3 +155,32 @@ def test_a_supervisor_hold_between_inputs_is_no_starved_gap() -> None:
     asyncio.run(c._tick(T0 + 1_000_000))  # not servoing: the supervisor's setpoint
     c._note_gap(T0 + 2_000_000)
     assert float(c._sent(push, 0.0, v_v)[0]) == pytest.approx(0.1 / hold_s)
+
+
+def test_a_plan_flown_on_is_safe_to_hold_for_the_velocity_its_lag_still_holds() -> None:
+    """The follower sends a plan's next input with the velocity the attitude lag has in store
+    (v + tau a), as a tick does: at 0.2 m/s, tilted for 2 m/s^2, a push is clipped to what
+    keeps the settled velocity inside v_max, not the bare 0.2 m/s (beside two CPU hogs a plan
+    flown through busy ticks so reached 0.72 m/s against the 0.5 bound)."""
+    c = _companion(predict_latency=True)
+    sv, hold_s = c.profile.servo, c.profile.servo.hold_safe_s
+    v_max = float(c.profile.control.bounds.v_max[0])
+    delta_us = round(c.profile.control.delta_s * 1e6)
+    now = T0 + delta_us
+    c.link.autopilot_time_us = lambda local_s=None: now
+    c.link.set_setpoint = lambda sp, immediate=True: None
+    theta = -0.2  # nose down: accelerating north (+x of V at yaw 0)
+    st = c.link.state
+    st.attitude = AttitudeSample(now, (np.cos(theta / 2), 0.0, np.sin(theta / 2), 0.0))
+    st.velocity_ned, st.velocity_time_us = (0.2, 0.0, 0.0), now
+    c._feature = FeatureResult(np.array([0.3, 0.0, 1.0, 0.0]), now, 1)
+    c._last_sent = np.zeros(4)
+    c._plan_measured_us = T0
+    c.supervisor.state = State.SERVOING
+    push = float(c.nmpc.u_max[0])
+    plan = np.array([[0.0, 0.0, 0.0, 0.0], [push, 0.0, 0.0, 0.0]])
+    asyncio.run(c._follow_plan(plan, T0))
+    a_x = 9.8 * np.tan(-theta)
+    settled = 0.2 + sv.attitude_lag_s * a_x
+    assert c._last_sent[0] == pytest.approx((v_max - settled) / hold_s, abs=0.02)
+    assert c._last_sent[0] < 0.8 * (v_max - 0.2) / hold_s  # the bare velocity's clip
