@@ -1,4 +1,4 @@
-"""Reliability campaign (issue 7): many randomised flights of the real SITL and companion.
+"""Reliability campaign: many randomised flights of the real SITL and companion.
 
 ``scripts/campaign.py --flights N --seed S [--jobs J] [--out DIR]`` draws every flight from
 the seed (initial pose, disturbance, sensor noise, camera latency and drops, faults), flies J
@@ -7,8 +7,11 @@ their own ``--instance`` ports, killed at a per-flight wall-clock limit), judges
 from the SITL's truth log and the companion's flight logs, and writes ``DIR/report.md``,
 ``DIR/report.json`` and PNG plots. ``--only K`` replays flight K of seed S alone.
 
+``--wind`` flies every flight in a drawn wind as well (the same poses, disturbances and faults
+otherwise) and adds a figure of the final pose error against the wind's push.
+
 The last line printed is one JSON object: flights, passed, violations, hangs,
-t_converge_s_median, t_converge_s_p95 (and a few more keys).
+t_converge_s_median, t_converge_s_p95, pose_error_m_p95 (and a few more keys).
 
 The jobs are modules beside it: ``campaign_draw`` (the draw), ``campaign_fly`` (flying one
 flight, its faults), ``campaign_judge`` (judging it) and ``campaign_report`` (the report).
@@ -57,6 +60,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--hogs", type=int, default=0, help="busy processes beside the flights")
     p.add_argument(
+        "--wind",
+        action="store_true",
+        help="every flight also in a drawn wind: steady (a push of up to 1 m/s^2 through the "
+        "vehicle's drag), Dryden turbulence none / light / moderate, sometimes a gust",
+    )
+    p.add_argument(
         "--sitl-nice",
         type=int,
         default=0,
@@ -68,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.sitl_nice < 0 and os.geteuid() != 0:
         print("campaign: --sitl-nice below 0 needs root", file=sys.stderr)
         return 2
-    lim = limits_from_profile(args.profile, yaw_max_rad=args.yaw_max)
+    lim = limits_from_profile(args.profile, yaw_max_rad=args.yaw_max, wind=args.wind)
     if args.rejudge:
         t0 = time.monotonic()
         fdirs = sorted(args.out.resolve().glob("flight[0-9]*"))

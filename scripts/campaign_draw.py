@@ -1,5 +1,6 @@
 """The campaign's draw: every flight's initial pose, disturbance, sensor noise, camera
-latency and drops, and faults, from (seed, index) alone, and the SITL overrides that fly it."""
+latency and drops, faults and (with ``--wind``) wind, from (seed, index) alone, and the SITL
+overrides that fly it."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ import yaml
 from flightlib import PAPER_TARGET
 
 from sitl.camera.pinhole import intrinsics, project_points, quaternion_from_euler
+from sitl.config import load_sitl_config
 
 FAULT_KINDS = ("target_hidden", "link_cut", "companion_killed", "gcs_takeover")
 FAULT_PROBABILITY = {
@@ -23,6 +25,8 @@ FAULT_PROBABILITY = {
     "gcs_takeover": 0.12,
 }
 DISTURBANCE_TYPES = ("none", "constant", "bounded_random", "gust")
+WIND_TURBULENCE = ("none", "light", "moderate")
+WIND_GUST_PROBABILITY = 0.3
 
 
 @dataclass(frozen=True)
@@ -57,6 +61,10 @@ class FlightDraw:
     latency_s: float
     drop_probability: float
     faults: tuple[Fault, ...] = ()
+    # The SITL's WindConfig mapping (air velocity m/s NED, turbulence, gust), or None (calm);
+    # ``wind_accel_m_s2``: the steady wind's push on the hovering vehicle (m/s^2, its drag).
+    wind: dict[str, Any] | None = None
+    wind_accel_m_s2: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -74,17 +82,30 @@ class DrawLimits:
     yaw_max_rad: float = 0.8
     above_fraction: float = 0.15
     above_factor: tuple[float, float] = (1.5, 4.0)
+    wind: bool = False  # draw a wind for every flight too
+    wind_accel_max_m_s2: float = 1.0  # the steady wind's push, up to this (m/s^2)
+    # The SITL vehicle's horizontal drag and mass (sitl.vehicle), to turn a push into a wind.
+    mass_kg: float = 1.2
+    linear_drag_n_s_m: float = 0.05
+    drag_cd_area_m2: float = 0.04
+    air_density_kg_m3: float = 1.225
 
 
 def limits_from_profile(profile: Path, **overrides: Any) -> DrawLimits:
-    """Bounds (s_max, z*, w_bar, t_abort_s) read from the companion's sections of ``profile``."""
+    """Bounds (s_max, z*, w_bar, t_abort_s) read from the companion's sections of ``profile``,
+    the vehicle's mass and horizontal drag from its sitl: section."""
     doc = yaml.safe_load(profile.read_text())
+    vehicle = load_sitl_config(profile).vehicle
     return DrawLimits(
         s_max=tuple(float(v) for v in doc["control"]["bounds"]["s_max"]),
         z_star_m=float(doc["desired"]["height_m"]),
         w_bar=float(doc["control"]["w_bar"]),
         t_abort_s=float(doc.get("supervisor", {}).get("t_abort_s", 5.0)),
         offboard_loss_s=float(doc["sitl"].get("params", {}).get("COM_OF_LOSS_T", 1.0)),
+        mass_kg=vehicle.mass_kg,
+        linear_drag_n_s_m=vehicle.linear_drag_n_s_m[0],
+        drag_cd_area_m2=vehicle.drag_cd_area_m2[0],
+        air_density_kg_m3=vehicle.air_density_kg_m3,
         **overrides,
     )
 
@@ -158,6 +179,49 @@ def draw_disturbance(rng: random.Random, lim: DrawLimits) -> tuple[dict[str, Any
     )
 
 
+def wind_speed_for(accel_m_s2: float, lim: DrawLimits) -> float:
+    """The horizontal air speed (m/s) whose drag pushes the hovering vehicle with
+    ``accel_m_s2``: m a = k w + rho CdA w^2 / 2 (the SITL's drag model, docs/sitl-wind.md)."""
+    a2 = 0.5 * lim.air_density_kg_m3 * lim.drag_cd_area_m2
+    k, f = lim.linear_drag_n_s_m, lim.mass_kg * accel_m_s2
+    return (-k + math.sqrt(k * k + 4.0 * a2 * f)) / (2.0 * a2) if a2 > 0 else f / k
+
+
+def draw_wind(seed: int, index: int, lim: DrawLimits) -> tuple[dict[str, Any], float]:
+    """Flight ``index``'s wind (the SITL's WindConfig mapping) and its steady push (m/s^2).
+
+    A steady horizontal wind pushing up to ``wind_accel_max_m_s2``, from any direction; Dryden
+    turbulence none, light or moderate; with WIND_GUST_PROBABILITY a 1-cosine gust of 0.2-0.5
+    m/s^2 more push, 1-3 s long, 3-15 s into the flight. Its own random stream: a campaign
+    with wind flies the same poses, disturbances and faults as one without."""
+    rng = random.Random(f"campaign:{seed}:{index}:wind")
+    accel = rng.uniform(0.0, lim.wind_accel_max_m_s2)
+    heading = rng.uniform(-math.pi, math.pi)
+    speed = wind_speed_for(accel, lim)
+    wind: dict[str, Any] = {
+        "steady_m_s": [
+            round(speed * math.cos(heading), 4),
+            round(speed * math.sin(heading), 4),
+            0.0,
+        ],
+        "turbulence": rng.choice(WIND_TURBULENCE),
+        "seed": rng.randrange(1_000_000),
+    }
+    if rng.random() < WIND_GUST_PROBABILITY:
+        gust = wind_speed_for(accel + rng.uniform(0.2, 0.5), lim) - speed
+        towards = heading + rng.uniform(-0.5, 0.5)
+        wind.update(
+            gust_amplitude_m_s=[
+                round(gust * math.cos(towards), 4),
+                round(gust * math.sin(towards), 4),
+                0.0,
+            ],
+            gust_start_s=round(rng.uniform(3.0, 15.0), 3),
+            gust_duration_s=round(rng.uniform(1.0, 3.0), 3),
+        )
+    return wind, round(accel, 4)
+
+
 def draw_faults(rng: random.Random) -> tuple[Fault, ...]:
     """Each fault with its probability, in a fixed order (a GCS takeover always last)."""
     faults = []
@@ -183,6 +247,7 @@ def draw_flight(seed: int, index: int, lim: DrawLimits, camera: Any) -> FlightDr
         "rate_rad_s": round(rng.uniform(0.0, 0.005), 6),
         "seed": rng.randrange(1_000_000),
     }
+    wind, wind_accel = draw_wind(seed, index, lim) if lim.wind else (None, 0.0)
     return FlightDraw(
         seed=seed,
         index=index,
@@ -197,6 +262,8 @@ def draw_flight(seed: int, index: int, lim: DrawLimits, camera: Any) -> FlightDr
         latency_s=round(rng.uniform(0.0, 0.08), 4),
         drop_probability=round(rng.uniform(0.0, 0.3), 4),
         faults=draw_faults(rng),
+        wind=wind,
+        wind_accel_m_s2=wind_accel,
     )
 
 
@@ -211,6 +278,8 @@ def sitl_args(draw: FlightDraw) -> tuple[str, ...]:
         "camera.drop_probability": draw.drop_probability,
         "camera.seed": draw.seed * 1000 + draw.index,
     }
+    if draw.wind is not None:
+        sets["scenarios.paper.wind"] = draw.wind
     args: list[str] = []
     for key, value in sets.items():
         # YAML, not JSON: YAML 1.1 reads "6e-05" (no dot) as a string, PyYAML writes 6.0e-05

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 from campaign_draw import FAULT_KINDS
-from campaign_judge import U_TOL, V_TOL
+from campaign_judge import POSE_TOL_M, U_TOL, V_TOL
 
 
 def percentile(values: list[float], q: float) -> float | None:
@@ -24,6 +24,7 @@ def summarise(results: list[dict[str, Any]], wall_s: float, jobs: int) -> dict[s
     within = [r for r in results if not r["above_w_bar"]]
     above = [r for r in results if r["above_w_bar"]]
     conv = [r["t_converge_s"] for r in within if r.get("t_converge_s") is not None]
+    pose = [r["final_pose_error_m"] for r in within if r.get("final_pose_error_m") is not None]
     faults = [f for r in results for f in r.get("faults", [])]
     by_kind = {
         k: {
@@ -48,6 +49,8 @@ def summarise(results: list[dict[str, Any]], wall_s: float, jobs: int) -> dict[s
         "errors": sum(r["outcome"] == "error" for r in results),
         "t_converge_s_median": percentile(conv, 50),
         "t_converge_s_p95": percentile(conv, 95),
+        "pose_error_m_p95": percentile(pose, 95),
+        "wind_flights": sum(_wind(r) is not None for r in results),
         "above_w_bar": len(above),
         "above_w_bar_passed": sum(r["passed"] for r in above),
         "above_w_bar_violations": sum(bool(r.get("violation")) for r in above),
@@ -58,6 +61,12 @@ def summarise(results: list[dict[str, Any]], wall_s: float, jobs: int) -> dict[s
         "wall_s_per_flight": round(statistics.fmean(flight_walls), 2) if results else None,
         "campaign_wall_s_per_flight": round(wall_s / len(results), 2) if results else None,
     }
+
+
+def _wind(result: dict[str, Any]) -> float | None:
+    """The steady wind's push (m/s^2) a flight was drawn with, None when it flew calm."""
+    draw = result.get("draw") or {}
+    return draw.get("wind_accel_m_s2") if draw.get("wind") else None
 
 
 def write_plots(results: list[dict[str, Any]], out: Path) -> list[str]:
@@ -124,6 +133,21 @@ def write_plots(results: list[dict[str, Any]], out: Path) -> list[str]:
     ax.set_ylabel("bound - |value|")
     ax.legend(fontsize=7)
     save(fig, ax, "Smallest margins per flight (truth)", "margins.png")
+
+    windy = [r for r in results if _wind(r) is not None and "final_pose_error_m" in r]
+    if windy:
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for outcome, colour in colours.items():
+            sel = [r for r in windy if r["outcome"] == outcome]
+            if sel:
+                ax.scatter([_wind(r) for r in sel], [r["final_pose_error_m"] for r in sel],
+                           c=colour, label=outcome)  # fmt: skip
+        ax.axhline(POSE_TOL_M, color="k", lw=0.8, ls="--", label=f"pass: {POSE_TOL_M} m")
+        ax.set_xlabel("steady wind's push on the hovering vehicle (m/s^2)")
+        ax.set_ylabel("final pose error (m, truth)")
+        ax.set_yscale("log")
+        ax.legend(fontsize=7)
+        save(fig, ax, "Final pose error in wind", "wind.png")
     return names
 
 
@@ -151,6 +175,8 @@ def report_markdown(summary: dict[str, Any], results: list[dict[str, Any]], cmd:
         f"| hangs | {s['hangs']} |",
         f"| errors | {s['errors']} |",
         f"| t_converge median / p95 (s) | {s['t_converge_s_median']} / {s['t_converge_s_p95']} |",
+        f"| final pose error p95 (m, within w_bar) | {s['pose_error_m_p95']} |",
+        f"| flights in wind | {s['wind_flights']} |",
         f"| crossings within w_bar, by bound | {s['crossed_within_w_bar'] or 'none'} |",
         f"| above w_bar: passed / violations | {s['above_w_bar_passed']} / "
         f"{s['above_w_bar_violations']} |",
@@ -212,7 +238,8 @@ def report_markdown(summary: dict[str, Any], results: list[dict[str, Any]], cmd:
         )
     lines += [
         "",
-        "![convergence](convergence_hist.png) ![poses](initial_poses.png) ![margins](margins.png)",
+        "![convergence](convergence_hist.png) ![poses](initial_poses.png) ![margins](margins.png)"
+        + (" ![wind](wind.png)" if s["wind_flights"] else ""),
         "",
     ]
     return "\n".join(lines)
@@ -247,6 +274,7 @@ def write_report(
         if not r["passed"]:
             print(f"replay flight {r['index']} ({r['outcome']}): {r['replay']}")
     keys = ("flights", "passed", "violations", "hangs", "t_converge_s_median", "t_converge_s_p95")
+    keys += ("pose_error_m_p95",)
     last = {k: summary[k] for k in keys}
     last.update({k: v for k, v in summary.items() if k not in keys and k != "faults"})
     print(json.dumps(last))
