@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import math
 import random
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -15,7 +15,9 @@ import yaml
 from flightlib import PAPER_TARGET
 
 from sitl.camera.pinhole import intrinsics, project_points, quaternion_from_euler
-from sitl.config import load_sitl_config
+from sitl.config import VehicleConfig, load_sitl_config
+from sitl.vehicle.quadrotor import Quadrotor
+from sitl.vehicle.trim import hover_trim
 
 FAULT_KINDS = ("target_hidden", "link_cut", "companion_killed", "gcs_takeover")
 FAULT_PROBABILITY = {
@@ -84,28 +86,21 @@ class DrawLimits:
     above_factor: tuple[float, float] = (1.5, 4.0)
     wind: bool = False  # draw a wind for every flight too
     wind_accel_max_m_s2: float = 1.0  # the steady wind's push, up to this (m/s^2)
-    # The SITL vehicle's horizontal drag and mass (sitl.vehicle), to turn a push into a wind.
-    mass_kg: float = 1.2
-    linear_drag_n_s_m: float = 0.05
-    drag_cd_area_m2: float = 0.04
-    air_density_kg_m3: float = 1.225
+    # The SITL's vehicle (its mass and drag turn a push into a wind, and tilt its hover).
+    vehicle: VehicleConfig = field(default_factory=VehicleConfig)
 
 
 def limits_from_profile(profile: Path, **overrides: Any) -> DrawLimits:
     """Bounds (s_max, z*, w_bar, t_abort_s) read from the companion's sections of ``profile``,
     the vehicle's mass and horizontal drag from its sitl: section."""
     doc = yaml.safe_load(profile.read_text())
-    vehicle = load_sitl_config(profile).vehicle
     return DrawLimits(
         s_max=tuple(float(v) for v in doc["control"]["bounds"]["s_max"]),
         z_star_m=float(doc["desired"]["height_m"]),
         w_bar=float(doc["control"]["w_bar"]),
         t_abort_s=float(doc.get("supervisor", {}).get("t_abort_s", 5.0)),
         offboard_loss_s=float(doc["sitl"].get("params", {}).get("COM_OF_LOSS_T", 1.0)),
-        mass_kg=vehicle.mass_kg,
-        linear_drag_n_s_m=vehicle.linear_drag_n_s_m[0],
-        drag_cd_area_m2=vehicle.drag_cd_area_m2[0],
-        air_density_kg_m3=vehicle.air_density_kg_m3,
+        vehicle=load_sitl_config(profile).vehicle,
         **overrides,
     )
 
@@ -120,9 +115,14 @@ def edge_distance_px(pixels: np.ndarray, width: int, height: int) -> float:
 
 
 def draw_pose(
-    rng: random.Random, lim: DrawLimits, camera: Any
+    rng: random.Random,
+    lim: DrawLimits,
+    camera: Any,
+    wind_ned: tuple[float, float, float] | None = None,
 ) -> tuple[tuple[float, float, float], float, tuple[float, float, float, float], float]:
-    """A hovering pose with s inside X and the whole target in the image (rejection sampling).
+    """A hovering pose with s inside X and the whole target in the image (rejection sampling),
+    the camera tilted with the vehicle's hover trim in the steady wind ``wind_ned`` (m/s, NED;
+    None: calm, level).
 
     Returns (position NED m, yaw rad, s0 = (s1, s2, s3, s4), smallest edge distance px)."""
     centroid = np.mean(np.asarray(PAPER_TARGET, dtype=float), axis=0)
@@ -143,6 +143,8 @@ def draw_pose(
             float(centroid[2] - h),
         )
         q = quaternion_from_euler(0.0, 0.0, yaw)
+        if wind_ned is not None:
+            q, _ = hover_trim(Quadrotor(lim.vehicle, pos, yaw, hovering=True), yaw, wind_ned)
         pixels, _ = project_points(np.asarray(PAPER_TARGET), pos, q, camera)
         edge = edge_distance_px(pixels, width, height)
         if edge >= lim.edge_min_px:
@@ -182,8 +184,9 @@ def draw_disturbance(rng: random.Random, lim: DrawLimits) -> tuple[dict[str, Any
 def wind_speed_for(accel_m_s2: float, lim: DrawLimits) -> float:
     """The horizontal air speed (m/s) whose drag pushes the hovering vehicle with
     ``accel_m_s2``: m a = k w + rho CdA w^2 / 2 (the SITL's drag model, docs/sitl-wind.md)."""
-    a2 = 0.5 * lim.air_density_kg_m3 * lim.drag_cd_area_m2
-    k, f = lim.linear_drag_n_s_m, lim.mass_kg * accel_m_s2
+    v = lim.vehicle
+    a2 = 0.5 * v.air_density_kg_m3 * v.drag_cd_area_m2[0]
+    k, f = v.linear_drag_n_s_m[0], v.mass_kg * accel_m_s2
     return (-k + math.sqrt(k * k + 4.0 * a2 * f)) / (2.0 * a2) if a2 > 0 else f / k
 
 
@@ -192,8 +195,9 @@ def draw_wind(seed: int, index: int, lim: DrawLimits) -> tuple[dict[str, Any], f
 
     A steady horizontal wind pushing up to ``wind_accel_max_m_s2``, from any direction; Dryden
     turbulence none, light or moderate; with WIND_GUST_PROBABILITY a 1-cosine gust of 0.2-0.5
-    m/s^2 more push, 1-3 s long, 3-15 s into the flight. Its own random stream: a campaign
-    with wind flies the same poses, disturbances and faults as one without."""
+    m/s^2 more push, 1-3 s long, 3-15 s into the flight. Its own random stream: the wind does
+    not depend on the rest of the draw (whose pose keeps the target in view of the camera
+    tilted into it, so may differ from the calm campaign's)."""
     rng = random.Random(f"campaign:{seed}:{index}:wind")
     accel = rng.uniform(0.0, lim.wind_accel_max_m_s2)
     heading = rng.uniform(-math.pi, math.pi)
@@ -238,7 +242,9 @@ def draw_faults(rng: random.Random) -> tuple[Fault, ...]:
 def draw_flight(seed: int, index: int, lim: DrawLimits, camera: Any) -> FlightDraw:
     """Flight ``index`` of the campaign with ``seed``: independent of every other index."""
     rng = random.Random(f"campaign:{seed}:{index}")
-    pos, yaw, s0, edge = draw_pose(rng, lim, camera)
+    wind, wind_accel = draw_wind(seed, index, lim) if lim.wind else (None, 0.0)
+    steady = None if wind is None else tuple(wind["steady_m_s"])
+    pos, yaw, s0, edge = draw_pose(rng, lim, camera, steady)
     dist, mag, above = draw_disturbance(rng, lim)
     noise = {
         "velocity_m_s": round(rng.uniform(0.0, 0.02), 5),
@@ -247,7 +253,6 @@ def draw_flight(seed: int, index: int, lim: DrawLimits, camera: Any) -> FlightDr
         "rate_rad_s": round(rng.uniform(0.0, 0.005), 6),
         "seed": rng.randrange(1_000_000),
     }
-    wind, wind_accel = draw_wind(seed, index, lim) if lim.wind else (None, 0.0)
     return FlightDraw(
         seed=seed,
         index=index,

@@ -19,20 +19,21 @@ from pathlib import Path
 import numpy as np
 
 from sitl.autopilot.personality import personality
-from sitl.autopilot.quat import euler_of, yaw_of
+from sitl.autopilot.quat import Quat, euler_of, yaw_of
 from sitl.camera.info import camera_facts
 from sitl.camera.pinhole import min_edge_px, project_points
 from sitl.camera.render import CameraRenderer
 from sitl.camera.stream import FrameStreamer, MpegTsStreamer
-from sitl.config import SitlConfig
+from sitl.config import ScenarioConfig, SitlConfig
 from sitl.mavlink.endpoint import CameraAdvert, MavlinkEndpoint
 from sitl.mavlink.params import ParamServer
 from sitl.mavlink.telemetry import HomePosition
 from sitl.truthlog import TruthLog
 from sitl.vehicle.disturbance import make_disturbance
 from sitl.vehicle.estimator import Estimator
-from sitl.vehicle.quadrotor import Quadrotor
+from sitl.vehicle.quadrotor import G, Quadrotor
 from sitl.vehicle.sensors import Sensors
+from sitl.vehicle.trim import hover_trim
 from sitl.vehicle.wind import make_wind
 
 log = logging.getLogger("sitl")
@@ -75,6 +76,7 @@ class Simulation:
         self.vehicle = Quadrotor(
             cfg.vehicle, scenario.position_m, scenario.yaw_rad, scenario.airborne
         )
+        trim = self._trim_hover(scenario) if scenario.airborne else None
         est_cfg = cfg.estimator
         self.estimator = Estimator(
             Sensors(cfg.sensor_noise),
@@ -96,6 +98,8 @@ class Simulation:
             self.autopilot.start_airborne(0.0, e.position_ned, yaw_of(e.q), ground_z)
         elif scenario.airborne:
             self.autopilot.start_airborne(0.0, scenario.position_m, scenario.yaw_rad)
+        if trim is not None:
+            self.autopilot.trim_hover(*trim)
         self.home = HomePosition(
             cfg.mavlink.home_lat_deg, cfg.mavlink.home_lon_deg, cfg.mavlink.home_alt_m
         )
@@ -147,6 +151,24 @@ class Simulation:
         self._stop = False
         self.ticks = 0
         self.wall_elapsed = 0.0
+
+    def _trim_hover(
+        self, scenario: ScenarioConfig
+    ) -> tuple[Quat, tuple[float, float, float]] | None:
+        """An airborne start in a steady push (the steady wind's drag, a constant disturbance)
+        hovers trimmed against it, as a vehicle that has been flying in it does: the vehicle
+        tilted, its rotors at the thrust that cancels the push. Returns (attitude, push m/s^2
+        NED) for the autopilot's setpoints and integrator, or None when nothing pushes."""
+        wind = scenario.wind or self.cfg.wind
+        dist = scenario.disturbance or self.cfg.disturbance
+        extra = dist.constant_m_s2 if dist.type == "constant" else (0.0, 0.0, 0.0)
+        q, push = hover_trim(self.vehicle, scenario.yaw_rad, wind.steady_m_s, extra)
+        if not any(push):
+            return None
+        f = self.cfg.vehicle.mass_kg * math.sqrt(push[0] ** 2 + push[1] ** 2 + (G + push[2]) ** 2)
+        v = self.vehicle
+        v.set_state(v.position_ned, (0.0, 0.0, 0.0), q, (0.0, 0.0, 0.0), (f / 4,) * 4)
+        return q, push
 
     def _emit(self, severity: int, text: str) -> None:
         if self.endpoint is None:

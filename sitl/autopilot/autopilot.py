@@ -206,6 +206,16 @@ class Autopilot:
         self._pos.reset()
         self._rate.reset()
 
+    def trim_hover(self, q: Quat, push_ned: Vec3) -> None:
+        """The airborne start hovers in a steady push ``push_ned`` (m/s^2, NED: the wind's drag
+        at rest, a constant disturbance): its velocity loop's integrator holds ``-push_ned``
+        and its setpoints are the trimmed attitude ``q`` (body FRD -> NED) and the thrust
+        that cancels it (:func:`sitl.vehicle.trim.hover_trim`)."""
+        self._pos.preload((-push_ned[0], -push_ned[1], -push_ned[2]))
+        self._q_sp = q
+        f = math.sqrt(push_ned[0] ** 2 + push_ned[1] ** 2 + (G + push_ned[2]) ** 2)
+        self._thrust_sp = self.hover_throttle * f / G
+
     # ------------------------------------------------------------------ the loop
     def update(self, t: float, est: Estimate) -> tuple[float, float, float, float]:
         """Motor commands (normalized [0, 1], PX4 quad X order) for the estimate at time t."""

@@ -62,6 +62,12 @@ class PositionController:
         self.vel_sp: tuple[float, float, float] = (NAN, NAN, NAN)
         self.acc_sp: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
+    def preload(self, acc_ned: tuple[float, float, float]) -> None:
+        """The velocity loop's integrator holding ``acc_ned`` (m/s^2, NED) at rest, within its
+        bounds: a hover that has been holding a steady push for a while."""
+        for i, lim in enumerate((INT_LIM_XY, INT_LIM_XY, INT_LIM_Z)):
+            self._int[i] = max(-lim, min(lim, float(acc_ned[i])))
+
     def update(
         self,
         dt: float,

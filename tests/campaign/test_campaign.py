@@ -19,6 +19,7 @@ from flightlib import PROFILE, ROOT
 from sitl.camera.pinhole import inside_image, project_points, quaternion_from_euler
 from sitl.cli import load_config
 from sitl.vehicle.quadrotor import Quadrotor
+from sitl.vehicle.trim import hover_trim
 
 CI_SEED = 2  # its 8 flights inject every fault kind and fly 2 above w_bar (checked below)
 CI_FLIGHTS = 8
@@ -77,21 +78,25 @@ def test_the_draw_is_accepted_by_the_sitl_profile(lim, camera):
         assert math.isclose(cfg.camera.latency_s, d.latency_s)
 
 
-def test_a_wind_draw_pushes_as_drawn_and_leaves_the_rest_of_the_flight_alone(lim, camera):
-    """``--wind`` adds a wind to each flight from its own random stream (the same poses,
-    disturbances and faults as the calm campaign); its steady part pushes the hovering SITL
-    vehicle, through the SITL's own drag, with the drawn acceleration; the SITL takes it."""
+def test_a_wind_draw_pushes_as_drawn_and_the_tilted_camera_sees_the_target(lim, camera):
+    """``--wind`` adds a wind to each flight; its steady part pushes the hovering SITL vehicle,
+    through the SITL's own drag, with the drawn acceleration; the camera, tilted with the
+    vehicle's hover trim into it, sees the whole target; the SITL takes the wind."""
     windy = dataclasses.replace(lim, wind=True)
     vehicle = load_config(PROFILE, []).vehicle
+    target = np.asarray(load_config(PROFILE, []).target.points_m)
     turbulence, gusts = set(), 0
     for i in range(40):
-        calm, d = draw_flight(7, i, lim, camera), draw_flight(7, i, windy, camera)
-        assert calm.wind is None and d.wind is not None
-        assert dataclasses.replace(d, wind=None, wind_accel_m_s2=0.0) == calm
-        assert 0.0 <= d.wind_accel_m_s2 <= lim.wind_accel_max_m_s2
+        assert draw_flight(7, i, lim, camera).wind is None
+        d = draw_flight(7, i, windy, camera)
+        assert d.wind is not None and 0.0 <= d.wind_accel_m_s2 <= lim.wind_accel_max_m_s2
+        steady = tuple(d.wind["steady_m_s"])
         quad = Quadrotor(vehicle, d.position_m, d.yaw_rad, hovering=True)
-        push = np.linalg.norm(quad.drag_accel_ned(tuple(d.wind["steady_m_s"])))
+        push = np.linalg.norm(quad.drag_accel_ned(steady))
         assert push == pytest.approx(d.wind_accel_m_s2, abs=2e-3)
+        q, _ = hover_trim(quad, d.yaw_rad, steady)
+        pixels, depth = project_points(target, d.position_m, q, camera)
+        assert inside_image(pixels, depth, camera).all()
         cfg = load_config(PROFILE, [a for a in sitl_args(d) if a != "--set"])
         wind = cfg.scenarios["paper"].wind
         assert wind is not None and np.allclose(wind.steady_m_s, d.wind["steady_m_s"])

@@ -81,9 +81,10 @@ def test_bad_wind_keys_exit_2_naming_the_key(override: str, key: str) -> None:
     assert f"'{key}" in proc.stderr
 
 
-def test_hold_in_a_steady_wind_over_the_process(tmp_path: Path) -> None:
-    """5 m/s of air moving east: the vehicle, held by its autopilot (the airborne start's
-    AUTO_LOITER), comes back to its pose leaning west; the log has the wind and the drag."""
+def test_a_hover_in_a_steady_wind_starts_trimmed_and_holds_its_pose(tmp_path: Path) -> None:
+    """5 m/s of air moving east: the airborne start has been flying in it (leaning west, its
+    hold's integrator holding the drag), so AUTO_LOITER keeps the pose from the first step
+    (started level it was blown 0.1 m east first); the log has the wind and the drag."""
     log = run_sitl(tmp_path / "truth.csv", "--set", "wind.steady_m_s=[0, 5, 0]")
     late = log["t"] > 15.0
     assert np.all(log["wind_e"] == 5.0) and np.all(log["wind_n"] == 0.0)
@@ -91,13 +92,26 @@ def test_hold_in_a_steady_wind_over_the_process(tmp_path: Path) -> None:
     drag = (0.05 * 5.0 + 0.5 * 1.225 * 0.04 * 25.0) / 1.2  # 0.72 m/s^2, the vehicle at rest
     assert log["fwy"][late] == pytest.approx(drag, rel=0.03)
     assert np.abs(log["fwx"][late]).max() < 0.01
-    # pushed east, caught, and brought back (the scenario's pose is (0, 0, -1))
-    assert log["y"].max() > 0.05
-    assert np.abs(log["y"][late]).max() < 0.05 and np.abs(log["x"][late]).max() < 0.01
-    assert np.abs(log["z"][late] + 1.0).max() < 0.02
-    # leaning west: roll left (negative) by atan(drag / g); wx wy wz (the disturbance) stay 0
+    # the scenario's pose is (0, 0, -1), held from the start
+    assert np.abs(log["y"]).max() < 0.02 and np.abs(log["x"]).max() < 0.01
+    assert np.abs(log["z"] + 1.0).max() < 0.02
+    # leaning west from the start: roll left (negative) by atan(drag / g); wx wy wz (the
+    # disturbance) stay 0
+    assert log["roll"][0] == pytest.approx(-math.atan2(drag, 9.8), rel=0.05)
     assert log["roll"][late] == pytest.approx(-math.atan2(drag, 9.8), rel=0.05)
     assert np.all(log["wx"] == 0.0)
+
+
+def test_a_hover_in_a_constant_disturbance_starts_trimmed_too(tmp_path: Path) -> None:
+    """A constant acceleration disturbance is a steady push as the wind's drag is."""
+    log = run_sitl(
+        tmp_path / "truth.csv",
+        "--set",
+        "scenarios.desired.disturbance={type: constant, constant_m_s2: [0.5, 0, 0]}",
+        seconds=5.0,
+    )
+    assert np.abs(log["x"]).max() < 0.02 and np.abs(log["z"] + 1.0).max() < 0.02
+    assert log["pitch"][0] == pytest.approx(math.atan2(0.5, 9.8), rel=0.05)  # nose up
 
 
 def test_calm_air_logs_zero_wind_and_the_drag_of_the_vehicles_own_motion(
