@@ -294,7 +294,9 @@ def sitl_args(draw: FlightDraw) -> tuple[str, ...]:
 
 
 def replay_command(draw: FlightDraw, out: Path) -> str:
+    """The command that flies ``draw`` again alone (with ``--wind`` when it had a wind)."""
     return (
         f"PYTHONPATH=. .venv/bin/python scripts/campaign.py --seed {draw.seed} "
-        f"--only {draw.index} --out {out / f'replay{draw.index:04d}'}"
+        f"--only {draw.index}{' --wind' if draw.wind is not None else ''} "
+        f"--out {out / f'replay{draw.index:04d}'}"
     )

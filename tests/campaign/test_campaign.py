@@ -13,7 +13,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from campaign_draw import FAULT_KINDS, draw_flight, limits_from_profile, sitl_args
+from campaign_draw import (
+    FAULT_KINDS,
+    draw_flight,
+    limits_from_profile,
+    replay_command,
+    sitl_args,
+)
 from flightlib import PROFILE, ROOT
 
 from sitl.camera.pinhole import inside_image, project_points, quaternion_from_euler
@@ -103,6 +109,9 @@ def test_a_wind_draw_pushes_as_drawn_and_the_tilted_camera_sees_the_target(lim, 
         turbulence.add(wind.turbulence)
         gusts += wind.gust_start_s is not None
     assert turbulence == {"none", "light", "moderate"} and 0 < gusts < 40
+    # the replay command draws the same flight, wind included
+    assert " --wind " in replay_command(d, Path("out"))
+    assert "--wind" not in replay_command(draw_flight(7, 0, lim, camera), Path("out"))
 
 
 def test_the_ci_draw_covers_every_fault_and_some_flights_above_w_bar(lim, camera):
