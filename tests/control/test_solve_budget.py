@@ -48,7 +48,9 @@ def test_an_infeasible_solve_stops_at_its_budget(infeasible) -> None:
         took_s, res = _timed(nmpc, budget)
         assert res.used_fallback  # never without an input
         assert took_s <= 0.02 + OVERRUN_S, (took_s, free_s, res.message)
-        assert took_s < free_s / 2, (took_s, free_s)
+        # Stopped well before the free solve's end (about 50 ms here, 34 ms once beside a CPU
+        # hog, against 21 ms stopped): half of it was too thin a margin on a loaded host.
+        assert took_s < 0.8 * free_s, (took_s, free_s)
 
 
 def test_ipopt_stops_at_the_deadline() -> None:
