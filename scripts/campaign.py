@@ -108,6 +108,7 @@ def main(argv: list[str] | None = None) -> int:
                     args.flight_timeout,
                     args.companion_cpu_quota,
                     args.sitl_nice,
+                    args.profile.resolve(),
                 )
                 for d in draws
             ]

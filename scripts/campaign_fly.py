@@ -13,7 +13,7 @@ from typing import Any
 
 from campaign_draw import DrawLimits, FlightDraw, replay_command, sitl_args
 from campaign_judge import judge_flight
-from flightlib import BASE_PORTS, FlightControl, _port_free, fly
+from flightlib import BASE_PORTS, PROFILE, FlightControl, _port_free, fly
 from pymavlink.dialects.v20 import common as mavlink
 
 SPEED = 2.0  # the integration tests' speed: faster lets the companion's wall time eat sim time
@@ -108,8 +108,10 @@ def run_one(
     timeout_s: float,
     cpu_quota: float | None = None,
     sitl_nice: int = 0,
+    profile: Path = PROFILE,
 ) -> dict[str, Any]:
-    """Fly and judge one drawn flight; never raises (a crash is a failed flight)."""
+    """Fly and judge one drawn flight with ``profile`` (the SITL's and the companion's);
+    never raises (a crash is a failed flight)."""
     fdir = out / f"flight{draw.index:04d}"
     record: dict[str, Any] = {}
     t0 = time.monotonic()
@@ -125,6 +127,7 @@ def run_one(
             during=hook if draw.faults else None,
             companion_cpu_quota=cpu_quota,
             sitl_nice=sitl_nice,
+            profile=profile,
         )
         result = judge_flight(res, draw, record, lim)
     except Exception as exc:  # a broken flight is a result, not the campaign's end
@@ -137,5 +140,6 @@ def run_one(
     result["injection"] = record  # what the hook did, for --rejudge
     result["draw"] = asdict(draw)
     result["replay"] = replay_command(draw, out)
+    fdir.mkdir(parents=True, exist_ok=True)  # a flight that broke early never made it
     (fdir / "result.json").write_text(json.dumps(result, indent=1))
     return result

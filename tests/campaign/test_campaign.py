@@ -183,3 +183,25 @@ def test_small_campaign_has_no_violation_within_w_bar(ci_campaign):
     ]
     assert not bad, bad
     assert last["violations"] == 0
+
+
+def test_the_campaign_flies_the_profile_it_is_given(lim, camera, tmp_path, monkeypatch):
+    """``--profile P`` is what the SITL and the companion fly, not only where the draw's bounds
+    come from (it flew config/sitl.yaml whatever P was)."""
+    import campaign
+    import campaign_fly
+
+    other = tmp_path / "other.yaml"
+    other.write_text(PROFILE.read_text())
+    flown: list[Path] = []
+
+    def fly(out_dir, **kwargs):
+        flown.append(kwargs["profile"])
+        raise RuntimeError("not flown here")
+
+    monkeypatch.setattr(campaign_fly, "fly", fly)
+    argv = ["--flights", "1", "--jobs", "1", "--profile", str(other), "--out", str(tmp_path / "o")]
+    assert campaign.main(argv) == 0
+    assert flown == [other.resolve()]
+    report = json.loads((tmp_path / "o" / "report.json").read_text())
+    assert report["flights"][0]["outcome"] == "error"
