@@ -35,7 +35,7 @@ from sitl.camera.render import CameraRenderer
 from sitl.camera.stream import FrameStreamer, MpegTsStreamer
 from sitl.config import SitlConfig
 from sitl.follow.link import FollowLink, LinkUrl
-from sitl.follow.source import SourceName, StatusTracker, TruthSource
+from sitl.follow.source import SourceName, StatusTracker, TruthSource, VehicleStatus
 from sitl.follow.truth import SAME_TIME_S, Geodetic, GeoTruth, TruthSample, pose_at, to_local
 from sitl.truthlog import TruthLog
 
@@ -82,7 +82,8 @@ def percentiles(values: list[float]) -> dict[str, float | int]:
 class CameraFollower:
     """Follows one vehicle's truth on ``opts.follow`` (and its status on ``opts.status``).
 
-    ``emit(event)`` receives the JSON events (``origin``); ``run()`` loops until ``stop()``.
+    ``emit(event)`` receives the JSON events (``origin``, ``status``); ``run()`` loops until
+    ``stop()``.
     """
 
     def __init__(
@@ -111,6 +112,7 @@ class CameraFollower:
         self._last_truth_rx: float | None = None
         self._lost = False
         self._waiting_warned = False
+        self._reported_status = VehicleStatus()
         self.samples = 0
         self.stale_samples = 0  # not newer than the newest: duplicates, reordered datagrams
         self.restarts = 0
@@ -213,6 +215,7 @@ class CameraFollower:
             assert self.streamer is not None
             self.streamer.poll(newest.t_s)
             for sample in self._pending:
+                self._report_status(sample.t_s)
                 self._log_truth(sample)
             self._pending.clear()
         timeout = self.opts.truth_timeout_s
@@ -262,6 +265,14 @@ class CameraFollower:
             if t_frame <= t + SAME_TIME_S:
                 return number
         return -1
+
+    def _report_status(self, t_s: float) -> None:
+        """Emit a ``status`` event when the followed vehicle's armed / mode / landed state
+        changes, so an operator (or a test) knows what the truth rows from ``t_s`` on carry."""
+        st = self.status.status(self.source.system_id)
+        if st != self._reported_status:
+            self._reported_status = dataclasses.replace(st)
+            self._emit({"event": "status", "t_s": round(t_s, 6), **dataclasses.asdict(st)})
 
     def _log_truth(self, s: TruthSample) -> None:
         if self.truth is None:

@@ -140,6 +140,12 @@ def truth_errors(follower_csv: Path, sitl_csv: Path) -> dict[str, float]:
     return out
 
 
+def disarmed_heard(follower: FollowerProcess) -> bool:
+    """The follower has reported the followed vehicle disarmed (its truth rows carry it)."""
+    status = json_event(list(follower.lines), "status")
+    return status is not None and status["armed"] == 0
+
+
 def check_modes(follower_csv: Path, sitl_csv: Path) -> None:
     """The mode columns take the SITL's values once heard (late by up to a HEARTBEAT period)."""
     ours = read_truth_log(follower_csv)
