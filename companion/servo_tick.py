@@ -24,7 +24,7 @@ from companion.estimation.disturbance import DisturbanceObserver
 from companion.estimation.velocity_aid import VelocityAid
 from companion.link.interface import VehicleLink
 from companion.link.modes import arducopter
-from companion.link.setpoints import Setpoint, hold_attitude, hold_velocity
+from companion.link.setpoints import Setpoint, hold_velocity
 from companion.profile import Profile
 from companion.rotations import yaw_of
 from companion.run_stats import Stats
@@ -441,8 +441,17 @@ class ServoMixin:
         drifting at its last velocity, and PX4 switches loops with the setpoint type. Zero
         on the truth: the autopilot's measured velocity error is added back (a hold in the
         estimate's terms drifted 0.05 m/s up in the SITL's PX4 SIH estimator while priming
-        on a loaded host, and 0.7 m/s on PX4's default SIH)."""
-        return hold_velocity(self._aid.error)
+        on a loaded host, and 0.7 m/s on PX4's default SIH).
+
+        With the disturbance estimate d as the acceleration feed-forward (-d, NED): PX4
+        zeroes its velocity loop's integrator while it flies attitude targets, so the hold
+        after an attitude servo starts with none, and a 1 m/s^2 push would carry the vehicle
+        at 1/MPC_XY_VEL_P_ACC of it (0.55 m/s) until the integrator caught up. ArduCopter
+        integrates a feed-forward into its velocity target (it would accelerate): none."""
+        if arducopter(self.link.modes) is not None:
+            return hold_velocity(self._aid.error)
+        d = self._disturbance.estimate
+        return hold_velocity(self._aid.error, tuple(float(-c) for c in d))
 
     def _hold(self, t_us: int) -> None:
         """The servo holds at ``t_us`` (autopilot us): :meth:`_hold_setpoint`, or level on
@@ -464,12 +473,19 @@ class ServoMixin:
         copter = arducopter(self.link.modes) is not None
         if copter and self.profile.control.output.mode == "attitude" and att is not None:
             # ArduCopter flies attitude and velocity targets in two modes (GUIDED_NOGPS,
-            # GUIDED): a mode switch per starved tick would add its own delays. Level keeps
-            # the velocity, which the inputs sent kept inside its bound (hold_safe_s).
-            hover = self.profile.control.output.hover_thrust
-            self.link.set_setpoint(hold_attitude(yaw_of(att.q), hover))
+            # GUIDED): a mode switch per starved tick would add its own delays. The attitude
+            # that cancels the disturbance estimate (level without one) keeps the velocity,
+            # which the inputs sent kept inside its bound (hold_safe_s).
+            self.link.set_setpoint(self._still_attitude(yaw_of(att.q)))
         else:
             self.link.set_setpoint(self._hold_setpoint())
+
+    def _still_attitude(self, yaw: float) -> Setpoint:
+        """The attitude setpoint of the input 0 (the vehicle sent minus the disturbance
+        estimate: it then keeps its velocity in the push) at heading ``yaw`` (rad, NED)."""
+        c = self.profile.control
+        sent = -self._input_offset(yaw)
+        return setpoint_for(sent, np.zeros(7), yaw, "attitude", c.delta_s, c.output.hover_thrust)
 
     def _report(self, now_us: int, x: np.ndarray, result: SolveResult) -> None:
         """NAMED_VALUE_FLOAT for the GCS at ``servo.status_rate_hz`` of autopilot time."""

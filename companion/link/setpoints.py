@@ -90,11 +90,15 @@ Setpoint = AttitudeSetpoint | VelocitySetpoint
 __all__ = ["AttitudeSetpoint", "Setpoint", "VelocitySetpoint", "encode_setpoint", "quat_from_euler"]
 
 
-def hold_velocity(error_ned: Sequence[float] = (0.0, 0.0, 0.0)) -> VelocitySetpoint:
+def hold_velocity(
+    error_ned: Sequence[float] = (0.0, 0.0, 0.0),
+    accel_ned: tuple[float, float, float] | None = None,
+) -> VelocitySetpoint:
     """Hold: zero true velocity and zero yaw rate. The target is in the autopilot's terms:
     ``error_ned`` (m/s, NED), what its velocity estimate has on top of the truth, where
-    measured; its loop, closing on the estimate, then holds the vehicle still."""
-    return VelocitySetpoint(tuple(float(v) for v in error_ned), None, 0.0)
+    measured; its loop, closing on the estimate, then holds the vehicle still.
+    ``accel_ned`` (m/s^2, NED): a feed-forward that cancels a known push (none: None)."""
+    return VelocitySetpoint(tuple(float(v) for v in error_ned), accel_ned, 0.0)
 
 
 def climb_velocity(rate_m_s: float) -> VelocitySetpoint:

@@ -88,8 +88,10 @@ def test_a_fresh_state_is_solved_and_a_stale_one_flies_the_plan_then_holds(compa
 
 def test_on_arducopter_in_attitude_output_the_hold_is_level(companion) -> None:
     """ArduCopter flies velocity targets in GUIDED and attitude ones in GUIDED_NOGPS: a hold
-    per starved tick stays an attitude target (level, hover thrust), no mode switch."""
+    per starved tick stays an attitude target (level, hover thrust, with no disturbance
+    estimate), no mode switch."""
     c = companion
+    c._disturbance.reset()
     modes = c.link.modes
     c.link.modes = modes_for("arducopter")
     try:
@@ -102,6 +104,38 @@ def test_on_arducopter_in_attitude_output_the_hold_is_level(companion) -> None:
     assert isinstance(hold, AttitudeSetpoint)
     np.testing.assert_allclose(hold.q, (1.0, 0.0, 0.0, 0.0), atol=1e-12)
     assert hold.thrust == c.profile.control.output.hover_thrust
+
+
+def test_in_a_push_the_hold_cancels_the_disturbance_estimate(companion) -> None:
+    """A disturbance estimate d (NED) of 0.6 m/s^2 north, 0.3 east: PX4's hold is zero velocity
+    with -d as its feed-forward (its velocity integrator starts at zero after attitude
+    targets); ArduCopter's velocity hold has none (it would integrate it into the target), and
+    its attitude hold leans into the push (pitch forward-down is negative, roll right is
+    positive: against north, pitch up; against east, roll left), at the thrust that holds
+    height."""
+    c = companion
+    d = np.array([0.6, 0.3, 0.0])
+    c._disturbance._d = d.copy()
+    modes = c.link.modes
+    try:
+        hold = c._hold_setpoint()
+        assert isinstance(hold, VelocitySetpoint)
+        np.testing.assert_allclose(hold.accel_ned, -d)
+        c.link.modes = modes_for("arducopter")
+        assert c._hold_setpoint().accel_ned is None
+        v = Vehicle(c)
+        tilted = v.tick(T0 + 9_000_000, 0.7)
+    finally:
+        c.link.modes = modes
+        c._disturbance.reset()
+    assert isinstance(tilted, AttitudeSetpoint)
+    w, x, y, z = tilted.q
+    roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = np.arcsin(2 * (w * y - z * x))
+    # The attitude whose thrust gives -d: tan(pitch) = d_n / g, sin(roll) = -d_e / (T/m).
+    assert pitch == pytest.approx(np.arctan(0.6 / 9.8), abs=1e-3)
+    assert roll == pytest.approx(-np.arcsin(0.3 / np.linalg.norm([0.6, 0.3, 9.8])), abs=1e-3)
+    assert tilted.thrust > c.profile.control.output.hover_thrust
 
 
 def test_a_cameras_own_latency_is_not_staleness() -> None:
