@@ -46,8 +46,8 @@ from companion.control.nmpc_backends import (
 )
 from companion.control.nmpc_backends import _nlpsol_options as _nlpsol_options
 from companion.control.nmpc_backends import _stage_keys as _stage_keys
+from companion.control.nmpc_problem import ND, NP, _Problem, local_law
 from companion.control.nmpc_problem import ProblemLayout as ProblemLayout
-from companion.control.nmpc_problem import _Problem, local_law
 
 log = logging.getLogger(__name__)
 
@@ -181,7 +181,7 @@ class RobustNMPC:
             True: ((self.backend, False), (self.backend, True), *backup, *rescue),
         }
         n = self.layout.n
-        self._ro_in = np.zeros(NX)
+        self._ro_in = np.zeros(NP)
         self._ro_x = np.zeros(NX * (n + 1))
         self._ro_u = np.zeros(NU * n)
         self._ro_e = np.zeros(self.layout.n_vis_slack + self.layout.n_level_slack)
@@ -286,7 +286,7 @@ class RobustNMPC:
                 self._cold_start(x)
                 for key in SHIFTED.values():
                     spare.args[key][:] = self.backend.args[key]
-                spare.args["p"][:] = x
+                self._write_p(spare.args, x)
                 if spare.deadline is not None:
                     spare.deadline.start(self.config.solver.time_limit_s)
                 spare.run()
@@ -320,10 +320,16 @@ class RobustNMPC:
 
     def _rollout_feedback(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Nominal trajectory (N+1, 7), (N, 4) under the saturated local law K (x - xr)."""
-        self._ro_in[:] = x
+        self._write_p({"p": self._ro_in}, x)
         self._ro_trigger()
         # CasADi stores matrices column-major: column k is x_k (u_k).
         return self._ro_x.reshape(-1, NX).copy(), self._ro_u.reshape(-1, NU).copy()
+
+    def _write_p(self, args: dict[str, np.ndarray], x: np.ndarray) -> None:
+        """The NLP's parameter in ``args``: the measured state ``x`` (7,) and the disturbance
+        estimate the inputs are sent less (the input box's offset, m/s^2 in V)."""
+        args["p"][:NX] = x
+        args["p"][NX:] = self._u_offset[:ND]
 
     def _pack(self, xs: np.ndarray, us: np.ndarray, out: np.ndarray) -> None:
         """Write the trajectory xs (N+1, 7) (x_0 is not a variable) and us (N, 4) into w."""
@@ -593,7 +599,7 @@ class RobustNMPC:
         src = self._warm_src
         saved = {key: src.res[key].copy() for key in SHIFTED}
         self._shift_warm_start(steps)
-        self.backend.args["p"][:] = x
+        self._write_p(self.backend.args, x)
         ok, _, _ = self.backend.run()
         if ok:
             self._warm_src = self.backend
@@ -702,7 +708,7 @@ class RobustNMPC:
             if backend is not self.backend:
                 for key in SHIFTED.values():
                     a[key][:] = guess[key]
-            a["p"][:] = x
+            self._write_p(a, x)
             t_run = time.perf_counter()
             ok, status_text, more = backend.run()
             took = time.perf_counter() - t_run

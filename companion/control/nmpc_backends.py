@@ -17,8 +17,7 @@ from companion.control import staged
 from companion.control.config import SolverConfig
 from companion.control.deadline import Deadline, deadline
 from companion.control.jit import compiled_solver_library, generated_solver_library
-from companion.control.model import NX
-from companion.control.nmpc_problem import ProblemLayout, _Problem
+from companion.control.nmpc_problem import NP, ProblemLayout, _Problem
 from companion.control.source_edits import _edit_generated
 
 # The NMPC's one logger, as before the backends had a module of their own: its name is what
@@ -138,7 +137,7 @@ def _buffers(problem: _Problem) -> tuple[dict[str, np.ndarray], dict[str, np.nda
     lay = problem.layout
     args = {
         "x0": np.zeros(lay.nw),
-        "p": np.zeros(NX),  # the measured state x_0
+        "p": np.zeros(NP),  # the measured state x_0 and the disturbance estimate
         "lbx": problem.lbw.copy(),
         "ubx": problem.ubw.copy(),
         "lbg": problem.lbg.copy(),
@@ -152,7 +151,7 @@ def _buffers(problem: _Problem) -> tuple[dict[str, np.ndarray], dict[str, np.nda
         "g": np.zeros(lay.ng),
         "lam_x": np.zeros(lay.nw),
         "lam_g": np.zeros(lay.ng),
-        "lam_p": np.zeros(NX),  # the generated solver's report (_report_convergence)
+        "lam_p": np.zeros(NP),  # the generated solver's report (_report_convergence)
     }
     return args, res
 
@@ -330,7 +329,7 @@ class _OptiBackend:
         lower_only = np.flatnonzero(np.isfinite(problem.lbw) & ~np.isfinite(problem.ubw))
         self.lbx = self.opti.parameter(self.box.size)
         self.ubx = self.opti.parameter(self.box.size)
-        self.x0 = self.opti.parameter(NX)
+        self.x0 = self.opti.parameter(NP)
         wp = [problem.nlp["x"], problem.nlp["p"]]
         f = ca.Function("f", wp, [problem.nlp["f"]])
         gfun = ca.Function("g", wp, [problem.nlp["g"]])

@@ -7,10 +7,16 @@ e_k (px) the soft real-image rows' slacks and l_k (px) the level-room rows'; for
 admits no input at stage N, the terminal slack is carried as ``(u_{N-1}, nu), (x_N, sigma)``
 with ``nu - sigma = 0`` (and the real-image rows must be hard). The measured state x_0 is the
 NLP's parameter ``p``, not a variable fixed by equal bounds: every QP is then 7 rows smaller
-(its KKT system 81 -> 74 rows at N = 4: the QPs 20 % faster, same solutions; measured).
+(its KKT system 81 -> 74 rows at N = 4: the QPs 20 % faster, same solutions; measured). The
+parameter's other part is ``d`` (3, m/s^2 in V), the disturbance estimate the servo sends the
+NMPC's input less (``u - d``): the real-image rows tilt the camera by the attitude of what is
+sent, not of the NMPC's ``u`` (in a 1 m/s^2 push the vehicle hovers 6 deg off level, 200 px of
+the image at f = 2000 px). ``p = (x_0, d)``; d is held at its value in V over the horizon (a
+yaw rate of 0.3 rad/s turns it by 0.12 rad over 0.4 s).
 Constraints, in order: per stage ``F(x_k, u_k) - x_{k+1} = 0`` (RK4 over delta, ``substeps``)
-then the real-image rows of (x_k, u_k) when enabled (``V(x_k, u_k) - e_k <= 0``, px) and the
-level-room rows of x_k (``VL(x_k) - l_k <= 0``, px); then those of the end of the horizon
+then the real-image rows of (x_k, u_k) when enabled (``V(x_k, u_k, d) - e_k <= 0``, px) and the
+level-room rows of x_k (``VL(x_k, d) - l_k <= 0``, px: in view at the attitude that holds
+still in the push, level without one); then those of the end of the horizon
 (x_N, u_{N-1}) and the terminal row. A measured state outside X is solved from, not refused;
 the tightened boxes of the design file bound x_1..x_N (hard, as U).
 
@@ -33,6 +39,9 @@ from companion.control import visibility as vis
 from companion.control.config import ControlConfig
 from companion.control.design import Design
 from companion.control.model import NU, NX, X_REF, f_casadi, rk4
+
+ND = 3  # the disturbance estimate in p, after x_0
+NP = NX + ND  # the NLP's parameter: (x_0, d)
 
 
 @dataclass(frozen=True)
@@ -118,6 +127,8 @@ class _Problem:
         P = design.P
         xs = ca.SX.sym("xs", NX)
         us = ca.SX.sym("us", NU)
+        ds = ca.SX.sym("ds", ND)
+        sent = us - ca.vertcat(ds, 0)  # what the vehicle is sent: its attitude's
         F = ca.Function(
             "F",
             [xs, us],
@@ -136,12 +147,12 @@ class _Problem:
             )
             V = ca.Function(
                 "V",
-                [xs, us],
+                [xs, us, ds],
                 # In pixels at the image edge (the LSE terms are in focal lengths): slacks and
                 # multipliers then come out in px and cost per px, of the cost's own scale.
                 [
                     self.geometry.f_px
-                    * ca.vertcat(*vis.aggregated_terms(xs, us, self.geometry, z_star, ca, 200.0))
+                    * ca.vertcat(*vis.aggregated_terms(xs, sent, self.geometry, z_star, ca, 200.0))
                 ],
             )
         nvis = V.size1_out(0) if V is not None else 0
@@ -153,13 +164,13 @@ class _Problem:
         VL = None
         if soft and vis_cfg.level_margin_px > 0:
             g_level = vis.image_geometry(vis_cfg.camera, desired_yaw, vis_cfg.level_margin_px)
-            level = ca.DM.zeros(NU)  # h = 0: hover thrust, level attitude
+            still = -ca.vertcat(ds, 0)  # u = 0: the attitude that holds still (level at d = 0)
             VL = ca.Function(
                 "VL",
-                [xs],
+                [xs, ds],
                 [
                     g_level.f_px
-                    * ca.vertcat(*vis.aggregated_terms(xs, level, g_level, z_star, ca, 200.0))
+                    * ca.vertcat(*vis.aggregated_terms(xs, still, g_level, z_star, ca, 200.0))
                 ],
             )
         nlevel = VL.size1_out(0) if VL is not None else 0
@@ -184,6 +195,7 @@ class _Problem:
             ubg.append(np.zeros(rows))
 
         X = [ca.SX.sym(f"x{k}", NX) for k in range(n + 1)]  # X[0]: the parameter
+        D = ca.SX.sym("d", ND)  # the parameter's other part
         U = [ca.SX.sym(f"u{k}", NU) for k in range(n)]
         # Soft rows: V(x_k, u_k) - e_k <= 0, e_k >= 0 (one slack per predicted step, shared by
         # its edges: only one edge of a small target can be violated at a time).
@@ -232,18 +244,18 @@ class _Problem:
                 lbg.append(np.zeros(NX))
                 ubg.append(np.zeros(NX))
             if V is not None:
-                leq_zero(stage(V, X[k], U[k]) - E[k], nvis)
+                leq_zero(stage(V, X[k], U[k], D) - E[k], nvis)
             if VL is not None:
                 # Also at k = 0 (a constant row there): every stage has the same rows.
-                leq_zero(stage(VL, X[k]) - L[k], nlevel)
+                leq_zero(stage(VL, X[k], D) - L[k], nlevel)
             if stage_local and V is not None and k == n - 1:
                 # hpipm: every row involves one stage, so the end of the horizon is written
                 # on F(x_{N-1}, u_{N-1}) (= x_N when feasible).
-                leq_zero(V(x_next, U[k]), nvis)
+                leq_zero(V(x_next, U[k], D), nvis)
         if V is not None and not stage_local:
-            leq_zero(stage(V, X[n], U[n - 1]) - E[n], nvis)
+            leq_zero(stage(V, X[n], U[n - 1], D) - E[n], nvis)
             if VL is not None:
-                leq_zero(stage(VL, X[n]) - L[n], nlevel)
+                leq_zero(stage(VL, X[n], D) - L[n], nlevel)
         e_n = X[n] - x_ref
         if mode == "penalty" and not carry:
             sigma = ca.SX.sym("sigma")
@@ -276,8 +288,9 @@ class _Problem:
         w_all, g_all = ca.vertcat(*w), ca.vertcat(*g)
         outs = [c.out for c in calls]
         g_inline = ca.substitute([g_all], outs, [c.function(*c.args) for c in calls])[0]
-        self.nlp = {"x": w_all, "p": X[0], "f": J, "g": g_inline}
-        self.staged = staged.StagedNLP(w_all, X[0], J, g_all, tuple(calls)) if calls else None
+        p_all = ca.vertcat(X[0], D)
+        self.nlp = {"x": w_all, "p": p_all, "f": J, "g": g_inline}
+        self.staged = staged.StagedNLP(w_all, p_all, J, g_all, tuple(calls)) if calls else None
         self.lbw = np.concatenate(lbw)
         self.ubw = np.concatenate(ubw)
         self.lbg = np.concatenate(lbg)
@@ -306,23 +319,23 @@ class _Problem:
         self.V = V
         # The saturated local law rolled out over the horizon (dual mode, cold starts), with
         # the smallest visibility slacks that make it feasible (zeros with hard rows).
-        x_in = ca.SX.sym("x0", NX)
-        xk = x_in
+        p_in = ca.SX.sym("p", NP)
+        xk, d_in = p_in[:NX], p_in[NX:]
         cols_x, cols_u, cols_e = [xk], [], []
         for _ in range(n):
             uk = local_law(design.K, xk, x_ref, u_max)
             if soft:
-                cols_e.append(ca.fmax(0, ca.mmax(V(xk, uk))))
+                cols_e.append(ca.fmax(0, ca.mmax(V(xk, uk, d_in))))
             xk = F(xk, uk)
             cols_x.append(xk)
             cols_u.append(uk)
         if soft:
-            cols_e.append(ca.fmax(0, ca.mmax(V(xk, cols_u[-1]))))
+            cols_e.append(ca.fmax(0, ca.mmax(V(xk, cols_u[-1], d_in))))
         if VL is not None:
-            cols_e += [ca.fmax(0, ca.mmax(VL(col))) for col in cols_x]
+            cols_e += [ca.fmax(0, ca.mmax(VL(col, d_in))) for col in cols_x]
         e_out = ca.vertcat(*cols_e) if soft else ca.SX(0, 1)
         self.rollout = ca.Function(
-            "rollout", [x_in], [ca.horzcat(*cols_x), ca.horzcat(*cols_u), e_out]
+            "rollout", [p_in], [ca.horzcat(*cols_x), ca.horzcat(*cols_u), e_out]
         )
 
 

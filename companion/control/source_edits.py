@@ -8,7 +8,7 @@ import logging
 import numpy as np
 
 from companion.control.kkt_order import stage_ordered_qr
-from companion.control.model import NX
+from companion.control.nmpc_problem import NP
 
 # The NMPC's one logger, as before these edits had a module of their own: its name is what
 # logging set-ups and the tests filter on.
@@ -17,7 +17,7 @@ log = logging.getLogger("companion.control.nmpc")
 
 # The generated sqpmethod returns no statistics, and with calc_lam_p off it copies its lam_p
 # output onto itself; that slot then carries the loop's own convergence figures.
-_LAM_P_COPY = f"if (d_nlp.lam_p) casadi_copy(d_nlp.lam_p, {NX}, d_nlp.lam_p);"
+_LAM_P_COPY = f"if (d_nlp.lam_p) casadi_copy(d_nlp.lam_p, {NP}, d_nlp.lam_p);"
 _SQP_REPORT = """if (d_nlp.lam_p) {
     casadi_int i_nan;
     casadi_real nonfinite = 0;

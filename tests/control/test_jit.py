@@ -146,7 +146,7 @@ def test_generated_solver_reports_a_nan_iterate_as_failed(paper_config, design, 
     nmpc = RobustNMPC(with_solver(paper_config, cache_dir=str(tmp_path)), design)
     backend = nmpc.backend
     assert isinstance(backend, nmpc_mod._GeneratedBackend)
-    backend.args["p"][:] = S0
+    backend.args["p"][: S0.size] = S0
     backend.args["x0"][:] = 0.0
     backend.args["x0"][3] = np.nan
     ok, message, _ = backend.run()

@@ -50,6 +50,28 @@ def _worst_row(nmpc: RobustNMPC, xs: np.ndarray, us: np.ndarray) -> float:
     return float(np.max(rows))
 
 
+def _worst_sent_px(nmpc: RobustNMPC, xs: np.ndarray, us: np.ndarray, d: np.ndarray) -> float:
+    """Largest real-image row (px) of a plan flown as the servo sends it, ``u - d``: the
+    camera tilts with the attitude of what is sent."""
+    return _worst_row(nmpc, xs, us - np.r_[d, 0.0]) * nmpc.problem.geometry.f_px
+
+
+@pytest.mark.parametrize("d", [(-0.8, 0.0, 0.0), (0.0, -0.8, 0.0)])
+def test_in_a_push_the_rows_hold_for_the_attitude_sent(soft_hard, d) -> None:
+    """From s(0), where the rows bind, with a disturbance estimate d (m/s^2, V): the servo
+    sends u - d, so the vehicle hovers tilted against the push. A plan made without d, flown
+    so, puts the target 250-290 px beyond the window; the plan made with d keeps it inside."""
+    soft, _ = soft_hard
+    d = np.asarray(d)
+    soft.reset()
+    blind = soft.solve(S0)
+    assert _worst_sent_px(soft, blind.x_pred, blind.u_pred, d) > 100
+    soft.reset()
+    res = soft.solve(S0, u_offset=np.r_[d, 0.0])
+    assert res.status == SolveStatus.SOLVED and res.visibility_slack_px <= 1e-6
+    assert _worst_sent_px(soft, res.x_pred, res.u_pred, d) <= 1e-3
+
+
 def test_the_near_edge_state_is_infeasible_with_hard_rows(soft_hard) -> None:
     _, hard = soft_hard
     geom = hard.problem.geometry
