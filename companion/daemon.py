@@ -143,6 +143,9 @@ class Companion(FrameFeedMixin, ServoMixin):
         self._vertical = VerticalLag(sv.thrust_lag_s, sv.actuation_delay_s)
         self._aid = VelocityAid(sv.velocity_aid, profile.desired.height_m)
         self._disturbance = DisturbanceObserver(sv.disturbance)
+        self._push = DisturbanceObserver(sv.disturbance)  # the whole push, either mode
+        self._push_last: tuple[int, np.ndarray] | None = None  # (t us, thrust's acc NED)
+        self._seed_push = True  # the next servo tick seeds the push from the attitude
         self._sent_h_ned = np.zeros(3)  # the acceleration last sent (m/s^2, NED), since
         self._sent_us: int | None = None
         self._applied_us: int | None = None  # when the servo's last input was applied
@@ -284,6 +287,8 @@ class Companion(FrameFeedMixin, ServoMixin):
             if new == State.PRIMING:
                 self._aid.reset()  # a new engagement: the error is measured afresh
                 self._disturbance.reset()
+                self._push.reset()
+                self._seed_push = True
             if self._follower is not None:
                 self._follower.cancel()
                 self._follower = None
@@ -451,6 +456,7 @@ class Companion(FrameFeedMixin, ServoMixin):
         row["frames_valid"] = self.stats.frames_valid
         row["verr_n"], row["verr_e"], row["verr_d"] = self._aid.error.tolist()
         row["dist_n"], row["dist_e"], row["dist_d"] = self._disturbance.estimate.tolist()
+        row["push_n"], row["push_e"], row["push_d"] = self._push.estimate.tolist()
         self.flight_log.write(row)
 
     def _finish(self) -> None:

@@ -58,6 +58,9 @@ COLUMNS = (
     "dist_n",
     "dist_e",
     "dist_d",
+    "push_n",
+    "push_e",
+    "push_d",
     "x_pred",
     "points",
 )

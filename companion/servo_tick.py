@@ -72,6 +72,9 @@ class ServoMixin:
     _vertical: VerticalLag
     _aid: VelocityAid
     _disturbance: DisturbanceObserver
+    _push: DisturbanceObserver
+    _push_last: tuple[int, np.ndarray] | None
+    _seed_push: bool
     _sent_h_ned: np.ndarray
     _sent_us: int | None
     _applied_us: int | None
@@ -105,6 +108,9 @@ class ServoMixin:
         x_measured = state_vector(feat.s, self._velocity_ned(), yaw)
         x = x_measured.copy()
         cfg = self.profile
+        if self._seed_push:
+            self._seed_from_attitude(now_us, yaw)
+        self._observe_push(now_us, yaw)
         if cfg.servo.predict_latency:
             x[:4] = self._bridged_features(feat, yaw, now_us)
             x = self._settled(x, now_us, yaw)
@@ -122,7 +128,7 @@ class ServoMixin:
             self.stats.stale_ticks += 1
             result, late = None, True
         else:
-            result, late = await self._solve(x, now_us, self._input_offset(yaw))
+            result, late = await self._solve(x, now_us, self._input_offset(yaw), self._tilt(yaw))
         solved_us = self.link.autopilot_time_us()
         if result is not None:
             st_ = self.stats
@@ -227,12 +233,12 @@ class ServoMixin:
             return
         yaw = yaw_of(st.attitude.q)
         x = state_vector(feat.s, self._velocity_ned(), yaw)
-        result, _ = await self._solve(x, now_us, self._input_offset(yaw))
+        result, _ = await self._solve(x, now_us, self._input_offset(yaw), self._tilt(yaw))
         if result is not None:
             self._solver_failures = self._solver_failures + 1 if result.used_fallback else 0
 
     async def _solve(
-        self, x: np.ndarray, now_us: int, u_offset: np.ndarray
+        self, x: np.ndarray, now_us: int, u_offset: np.ndarray, tilt: np.ndarray | None = None
     ) -> tuple[SolveResult | None, bool]:
         """Solve in the worker; (result, late). A solve over the late threshold is late: the
         loop goes on without it (its plan still warms the next solve, so under a starved CPU
@@ -252,7 +258,7 @@ class ServoMixin:
         budget = cfg.servo.late_fraction * cfg.control.delta_s / rate
         limit = SOLVE_BUDGET * cfg.control.delta_s / rate
         fut = loop.run_in_executor(
-            self._solver_pool, self.nmpc.solve, x, now_us / 1e6, limit, u_offset
+            self._solver_pool, self.nmpc.solve, x, now_us / 1e6, limit, u_offset, tilt
         )
         self._solving = fut
         try:
@@ -304,11 +310,12 @@ class ServoMixin:
         attitude and thrust lags still hold."""
         st = self.link.state
         sv = self.profile.servo
-        assert st.attitude is not None
         x = np.array(x, dtype=float)
         tpm = thrust_per_mass(self._last_sent)
-        a_now = measured_accel_v(st.attitude.q, yaw, tpm)
-        a_now[2] = self._vertical.at(now_us)
+        # What moves the vehicle is the thrust's acceleration plus the push: in a steady push
+        # the vehicle hovers tilted into it, and W = v + tau a of the thrust's alone was
+        # -tau d off (0.08 m/s in 0.8 m/s^2), which the NMPC flew as a standing offset.
+        a_now = self._thrust_accel_v(now_us, yaw) + rz(yaw).T @ self._push.estimate
         window_us = round(sv.velocity_window_s * 1e6)
         mean = window_mean_velocity(st.velocity_samples, window_us) if window_us else None
         if mean is not None:
@@ -322,6 +329,50 @@ class ServoMixin:
         v_age_s = (now_us - (st.velocity_time_us or now_us)) / 1e6
         z = self.profile.desired.height_m
         return predict_settled(x, self._last_u, a_now, tau, 0.0, z, v_age_s, jerk, tau2)
+
+    def _thrust_accel_v(self, now_us: int, yaw: float) -> np.ndarray:
+        """(3,) m/s^2, V: the acceleration the thrust gives now, horizontally from the
+        attitude (at the collective last sent), vertically from the commands
+        (:class:`companion.servo.VerticalLag`)."""
+        att = self.link.state.attitude
+        assert att is not None
+        a = measured_accel_v(att.q, yaw, thrust_per_mass(self._last_sent))
+        a[2] = self._vertical.at(now_us)
+        return a
+
+    def _seed_from_attitude(self, now_us: int, yaw: float) -> None:
+        """An engagement's first tick: the vehicle, held by the autopilot until now, hovers
+        tilted against the push, so the push is minus its thrust's horizontal acceleration
+        (the vertical one is unknown: none). Attitude output starts its disturbance estimate
+        there too, so the first attitude sent for u = 0 is the one the vehicle holds: started
+        from none, it levelled the vehicle and a 0.8 m/s^2 push took it to 0.68 m/s."""
+        a = self._thrust_accel_v(now_us, yaw)
+        push = -(rz(yaw) @ np.array([a[0], a[1], 0.0]))
+        self._push.seed(push)
+        if self.profile.control.output.mode == "attitude":
+            self._disturbance.seed(push)
+        self._seed_push = False
+
+    def _observe_push(self, now_us: int, yaw: float) -> None:
+        """The push observer (m/s^2, NED): the velocity's change less what the thrust gave
+        (trapezoids between ticks). It is the whole push in either output mode; the
+        disturbance observer is the attitude mode's push but the velocity mode's shortfall of
+        the autopilot's own loop, whose integrator holds the rest."""
+        a_ned = rz(yaw) @ self._thrust_accel_v(now_us, yaw)
+        last = self._push_last
+        if last is not None:
+            self._push.commanded(0.5 * (last[1] + a_ned), (now_us - last[0]) / 1e6)
+        self._push_last = (now_us, a_ned)
+        self._push.update(now_us, self._velocity_ned())
+
+    def _tilt(self, yaw: float) -> np.ndarray:
+        """(3,) m/s^2, V: what the vehicle's attitude carries beyond the NMPC's input u (the
+        real-image rows tilt the camera by u less it): the disturbance estimate the servo
+        sends u less in attitude output; in velocity output the autopilot's loop makes u
+        whatever the push, so its attitude carries the whole push."""
+        if self.profile.control.output.mode == "velocity":
+            return rz(yaw).T @ self._push.estimate
+        return self._input_offset(yaw)[:3]
 
     def _bridged_features(self, feat: FeatureResult, yaw_now: float, now_us: int) -> np.ndarray:
         """The frame's s brought from its capture time to ``now_us`` with the autopilot's

@@ -141,6 +141,7 @@ class RobustNMPC:
         # the servo sends less a disturbance estimate.
         self._u_lo, self._u_hi = -self.u_max.copy(), self.u_max.copy()
         self._u_offset = np.zeros(NU)
+        self._tilt = np.zeros(ND)  # the rows' tilt offset (p's d), m/s^2 in V
         cfg = config.solver
         hpipm = cfg.method == "sqpmethod" and "hpipm" in (cfg.qpsol, cfg.backup_qpsol)
         self.problem = _Problem(
@@ -326,10 +327,10 @@ class RobustNMPC:
         return self._ro_x.reshape(-1, NX).copy(), self._ro_u.reshape(-1, NU).copy()
 
     def _write_p(self, args: dict[str, np.ndarray], x: np.ndarray) -> None:
-        """The NLP's parameter in ``args``: the measured state ``x`` (7,) and the disturbance
-        estimate the inputs are sent less (the input box's offset, m/s^2 in V)."""
+        """The NLP's parameter in ``args``: the measured state ``x`` (7,) and the tilt the
+        real-image rows take the attitude of ``u`` less (m/s^2, V; :meth:`solve`)."""
         args["p"][:NX] = x
-        args["p"][NX:] = self._u_offset[:ND]
+        args["p"][NX:] = self._tilt
 
     def _pack(self, xs: np.ndarray, us: np.ndarray, out: np.ndarray) -> None:
         """Write the trajectory xs (N+1, 7) (x_0 is not a variable) and us (N, 4) into w."""
@@ -539,6 +540,7 @@ class RobustNMPC:
         t_s: float | None = None,
         budget_s: float | None = None,
         u_offset: np.ndarray | None = None,
+        tilt: np.ndarray | None = None,
     ) -> SolveResult:
         """One step of Algorithm 1 from the measured state ``x`` (7,) at time ``t_s`` (s).
 
@@ -546,17 +548,21 @@ class RobustNMPC:
         default): no attempt starts after it and IPOPT stops at it (an SQP attempt is bounded
         by its iterations). ``u_offset`` (4,): the input box of this solve is
         ``|u - u_offset| <= u_max`` (the servo sends ``u - u_offset``: a disturbance estimate,
-        m/s^2 in V, and 0 for the yaw rate). Never raises: on any failure the result carries
-        the fallback input.
+        m/s^2 in V, and 0 for the yaw rate). ``tilt`` (3,): what the vehicle's attitude
+        carries beyond u (m/s^2, V): the real-image rows tilt the camera by ``u - tilt``
+        (default: the offset's). Never raises: on any failure the result carries the
+        fallback input.
         """
         t0, c0 = time.perf_counter(), time.thread_time()
         limit = self.config.solver.time_limit_s
         self._deadline = t0 + (limit if budget_s is None else min(budget_s, limit))
         try:
             self._bound_inputs(np.zeros(NU) if u_offset is None else u_offset)
+            self._tilt = self._u_offset[:ND] if tilt is None else _finite_tilt(tilt)
         except ValueError:
-            log.exception("bad input offset; solving with none")
+            log.exception("bad input offset or tilt; solving with none")
             self._bound_inputs(np.zeros(NU))
+            self._tilt = np.zeros(ND)
         try:
             result = self._solve(np.asarray(x, dtype=float).reshape(-1), t_s, t0)
         except Exception as exc:  # the control loop must keep going, whatever happened
@@ -769,3 +775,11 @@ class RobustNMPC:
 def with_solver(config: ControlConfig, **changes: Any) -> ControlConfig:
     """``config`` with some ``solver`` fields replaced (benchmarks and tests)."""
     return replace(config, solver=replace(config.solver, **changes))
+
+
+def _finite_tilt(tilt: np.ndarray) -> np.ndarray:
+    """``tilt`` as a finite (3,) array; ValueError otherwise."""
+    out = np.asarray(tilt, dtype=float).reshape(ND)
+    if not np.all(np.isfinite(out)):
+        raise ValueError(f"tilt {out} is not finite")
+    return out.copy()

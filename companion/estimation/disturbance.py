@@ -73,6 +73,12 @@ class DisturbanceObserver:
         self._history: deque[tuple[int, np.ndarray]] = deque()  # (t us, d) of settle_s
         self._h_integral = np.zeros(3)  # m/s: the commanded h integrated since the last tick
 
+    def seed(self, d_ned: np.ndarray) -> None:
+        """Start from ``d_ned`` (m/s^2, NED, bounded as every estimate): what the vehicle's
+        attitude already carries when an engagement begins."""
+        lim = self.cfg.max_m_s2
+        self._d = np.clip(np.asarray(d_ned, dtype=float).reshape(3), -lim, lim)
+
     def restart(self) -> None:
         """Keep the estimate, forget the last tick: the vehicle was flown meanwhile by inputs
         the observer was not told of (the autopilot's hold)."""
