@@ -35,6 +35,7 @@ from companion.control import design as design_file
 from companion.control.nmpc import RobustNMPC, SolveResult
 from companion.desired import desired_features
 from companion.estimation.disturbance import DisturbanceObserver
+from companion.estimation.push import PushObserver
 from companion.estimation.velocity_aid import VelocityAid
 from companion.flight_log import FlightLog
 from companion.frame_feed import FrameFeedMixin
@@ -143,9 +144,7 @@ class Companion(FrameFeedMixin, ServoMixin):
         self._vertical = VerticalLag(sv.thrust_lag_s, sv.actuation_delay_s)
         self._aid = VelocityAid(sv.velocity_aid, profile.desired.height_m)
         self._disturbance = DisturbanceObserver(sv.disturbance)
-        self._push = DisturbanceObserver(sv.disturbance)  # the whole push, either mode
-        self._push_last: tuple[int, np.ndarray] | None = None  # (t us, thrust's acc NED)
-        self._seed_push = True  # the next servo tick seeds the push from the attitude
+        self._push = PushObserver(sv.disturbance)  # the whole push, either output mode
         self._sent_h_ned = np.zeros(3)  # the acceleration last sent (m/s^2, NED), since
         self._sent_us: int | None = None
         self._applied_us: int | None = None  # when the servo's last input was applied
@@ -288,7 +287,6 @@ class Companion(FrameFeedMixin, ServoMixin):
                 self._aid.reset()  # a new engagement: the error is measured afresh
                 self._disturbance.reset()
                 self._push.reset()
-                self._seed_push = True
             if self._follower is not None:
                 self._follower.cancel()
                 self._follower = None

@@ -6,6 +6,10 @@ worker, and fly the result: the setpoint sent at once, the plan's later inputs a
 delta by its follower, the hold when no input is valid. The pure math is
 :mod:`companion.servo`; the state it works on is the companion's, set in ``Companion.__init__``
 and declared below.
+
+About 550 lines: the tick's steps (the state settled, the observers fed, the solve, the input
+sent and followed, the hold) share that state, and split across modules each would need all
+of it.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ from companion.control.model import step_numpy
 from companion.control.nmpc import RobustNMPC, SolveResult
 from companion.control.setpoints import rz, thrust_per_mass, velocity_move
 from companion.estimation.disturbance import DisturbanceObserver
+from companion.estimation.push import PushObserver
 from companion.estimation.velocity_aid import VelocityAid
 from companion.link.interface import VehicleLink
 from companion.link.modes import arducopter
@@ -72,9 +77,7 @@ class ServoMixin:
     _vertical: VerticalLag
     _aid: VelocityAid
     _disturbance: DisturbanceObserver
-    _push: DisturbanceObserver
-    _push_last: tuple[int, np.ndarray] | None
-    _seed_push: bool
+    _push: PushObserver
     _sent_h_ned: np.ndarray
     _sent_us: int | None
     _applied_us: int | None
@@ -108,8 +111,6 @@ class ServoMixin:
         x_measured = state_vector(feat.s, self._velocity_ned(), yaw)
         x = x_measured.copy()
         cfg = self.profile
-        if self._seed_push:
-            self._seed_from_attitude(now_us, yaw)
         self._observe_push(now_us, yaw)
         if cfg.servo.predict_latency:
             x[:4] = self._bridged_features(feat, yaw, now_us)
@@ -340,30 +341,18 @@ class ServoMixin:
         a[2] = self._vertical.at(now_us)
         return a
 
-    def _seed_from_attitude(self, now_us: int, yaw: float) -> None:
-        """An engagement's first tick: the vehicle, held by the autopilot until now, hovers
-        tilted against the push, so the push is minus its thrust's horizontal acceleration
-        (the vertical one is unknown: none). Attitude output starts its disturbance estimate
-        there too, so the first attitude sent for u = 0 is the one the vehicle holds: started
-        from none, it levelled the vehicle and a 0.8 m/s^2 push took it to 0.68 m/s."""
-        a = self._thrust_accel_v(now_us, yaw)
-        push = -(rz(yaw) @ np.array([a[0], a[1], 0.0]))
-        self._push.seed(push)
-        if self.profile.control.output.mode == "attitude":
-            self._disturbance.seed(push)
-        self._seed_push = False
-
     def _observe_push(self, now_us: int, yaw: float) -> None:
-        """The push observer (m/s^2, NED): the velocity's change less what the thrust gave
-        (trapezoids between ticks). It is the whole push in either output mode; the
-        disturbance observer is the attitude mode's push but the velocity mode's shortfall of
-        the autopilot's own loop, whose integrator holds the rest."""
+        """The push observer's tick (:mod:`companion.estimation.push`). An engagement's first
+        seeds it from the attitude the autopilot's hold left, and attitude output's
+        disturbance estimate with it: the first attitude sent for u = 0 is then the one the
+        vehicle holds (started from none, it levelled the vehicle and a 0.8 m/s^2 push took
+        it to 0.68 m/s)."""
         a_ned = rz(yaw) @ self._thrust_accel_v(now_us, yaw)
-        last = self._push_last
-        if last is not None:
-            self._push.commanded(0.5 * (last[1] + a_ned), (now_us - last[0]) / 1e6)
-        self._push_last = (now_us, a_ned)
-        self._push.update(now_us, self._velocity_ned())
+        if self._push.seed_pending:
+            push = self._push.seed(a_ned)
+            if self.profile.control.output.mode == "attitude":
+                self._disturbance.seed(push)
+        self._push.update(now_us, a_ned, self._velocity_ned())
 
     def _tilt(self, yaw: float) -> np.ndarray:
         """(3,) m/s^2, V: what the vehicle's attitude carries beyond the NMPC's input u (the

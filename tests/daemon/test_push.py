@@ -25,7 +25,7 @@ def _hovering_in_the_push(mode: str) -> Companion:
     output = dataclasses.replace(p.control.output, mode=mode)
     p = dataclasses.replace(p, control=dataclasses.replace(p.control, output=output))
     c = Companion(p)
-    c._seed_push = False  # observed from still, not seeded
+    c._push.seed_pending = False  # observed from still, not seeded
     hover = attitude_target(-PUSH, 0.0, 0.0, p.control.delta_s, p.control.output.hover_thrust)
     c._last_sent = np.array([*-PUSH, 0.0])
     st = c.link.state
@@ -76,8 +76,9 @@ def test_an_engagement_starts_from_the_push_the_attitude_carries(mode: str) -> N
     hover = attitude_target(-PUSH, 0.0, 0.0, p.control.delta_s, p.control.output.hover_thrust)
     t_us = 5_000_000
     c.link.state.attitude = AttitudeSample(t_us, hover.q)
-    c._seed_from_attitude(t_us, 0.0)
+    c.link.state.velocity_ned, c.link.state.velocity_time_us = (0.0, 0.0, 0.0), t_us
+    c._observe_push(t_us, 0.0)
     np.testing.assert_allclose(c._push.estimate, PUSH, atol=0.01)
     expected = PUSH if mode == "attitude" else np.zeros(3)
     np.testing.assert_allclose(c._disturbance.estimate, expected, atol=0.01)
-    assert not c._seed_push
+    assert not c._push.seed_pending
