@@ -453,6 +453,13 @@ def report(d: Design, control: ControlConfig) -> str:
         f"  eps_bar (Thm 2)    {d.eps_bar:.4f}  "
         f"({'inside' if d.eps_bar <= d.eps else 'LARGER than'} Omega(eps))"
     )
+    lines.append(f"  w_bar              {control.w_bar:g}  (2-norm of what the model does not see)")
+    lines += [
+        "  The certificate holds for that w_bar. With servo.disturbance enabled (the",
+        "  default) the inputs are sent less the disturbance estimate, and w_bar then bounds",
+        "  that estimate's error (the push less what is cancelled), not the wind: a steady",
+        "  wind beyond w_bar is covered once the estimate has settled, turbulence only up to it.",
+    ]
     lines.append("")
     lines.append("Tightened state bounds |x_i| <= bound (k = prediction step, tau = k delta)")
     names = ["s1", "s2", "s3", "s4", "vx", "vy", "vz"]

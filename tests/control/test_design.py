@@ -117,6 +117,9 @@ def test_conditions_are_reported_with_their_slack(design, profile) -> None:
     text = design_mod.report(design, control)
     for c in design.conditions:
         assert c.name in text
+    # Which disturbance the certificate is for: w_bar, and that it bounds the estimate's error.
+    assert f"w_bar              {control.w_bar:g}" in text
+    assert "w_bar then bounds" in text
     failed = [c.name for c in design.conditions if not c.holds]
     if failed:
         assert "do NOT hold" in text
