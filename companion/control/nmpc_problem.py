@@ -8,10 +8,11 @@ admits no input at stage N, the terminal slack is carried as ``(u_{N-1}, nu), (x
 with ``nu - sigma = 0`` (and the real-image rows must be hard). The measured state x_0 is the
 NLP's parameter ``p``, not a variable fixed by equal bounds: every QP is then 7 rows smaller
 (its KKT system 81 -> 74 rows at N = 4: the QPs 20 % faster, same solutions; measured). The
-parameter's other part is ``d`` (3, m/s^2 in V), the disturbance estimate the servo sends the
-NMPC's input less (``u - d``): the real-image rows tilt the camera by the attitude of what is
-sent, not of the NMPC's ``u`` (in a 1 m/s^2 push the vehicle hovers 6 deg off level, 200 px of
-the image at f = 2000 px). ``p = (x_0, d)``; d is held at its value in V over the horizon (a
+parameter's other part is ``d`` (3, m/s^2 in V), what the vehicle's attitude carries beyond
+the NMPC's ``u`` (attitude output: the disturbance estimate the servo sends ``u`` less;
+velocity output: the whole push, which the autopilot's loop cancels): the real-image rows tilt
+the camera by the attitude of ``u - d`` (in a 1 m/s^2 push the vehicle hovers 6 deg off level,
+200 px of the image at f = 2000 px). ``p = (x_0, d)``; d is held at its value in V over the horizon (a
 yaw rate of 0.3 rad/s turns it by 0.12 rad over 0.4 s).
 Constraints, in order: per stage ``F(x_k, u_k) - x_{k+1} = 0`` (RK4 over delta, ``substeps``)
 then the real-image rows of (x_k, u_k) when enabled (``V(x_k, u_k, d) - e_k <= 0``, px) and the
