@@ -12,8 +12,8 @@ parameter's other part is ``d`` (3, m/s^2 in V), what the vehicle's attitude car
 the NMPC's ``u`` (attitude output: the disturbance estimate the servo sends ``u`` less;
 velocity output: the whole push, which the autopilot's loop cancels): the real-image rows tilt
 the camera by the attitude of ``u - d`` (in a 1 m/s^2 push the vehicle hovers 6 deg off level,
-200 px of the image at f = 2000 px). ``p = (x_0, d)``; d is held at its value in V over the horizon (a
-yaw rate of 0.3 rad/s turns it by 0.12 rad over 0.4 s).
+200 px of the image at f = 2000 px). ``p = (x_0, d)``; d is held at its value in V over the
+horizon (a yaw rate of 0.3 rad/s turns it by 0.12 rad over 0.4 s).
 Constraints, in order: per stage ``F(x_k, u_k) - x_{k+1} = 0`` (RK4 over delta, ``substeps``)
 then the real-image rows of (x_k, u_k) when enabled (``V(x_k, u_k, d) - e_k <= 0``, px) and the
 level-room rows of x_k (``VL(x_k, d) - l_k <= 0``, px: in view at the attitude that holds
