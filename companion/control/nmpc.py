@@ -287,7 +287,7 @@ class RobustNMPC:
                 self._cold_start(x)
                 for key in SHIFTED.values():
                     spare.args[key][:] = self.backend.args[key]
-                self._write_p(spare.args, x)
+                self._write_p(spare.args["p"], x)
                 if spare.deadline is not None:
                     spare.deadline.start(self.config.solver.time_limit_s)
                 spare.run()
@@ -321,16 +321,16 @@ class RobustNMPC:
 
     def _rollout_feedback(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Nominal trajectory (N+1, 7), (N, 4) under the saturated local law K (x - xr)."""
-        self._write_p({"p": self._ro_in}, x)
+        self._write_p(self._ro_in, x)
         self._ro_trigger()
         # CasADi stores matrices column-major: column k is x_k (u_k).
         return self._ro_x.reshape(-1, NX).copy(), self._ro_u.reshape(-1, NU).copy()
 
-    def _write_p(self, args: dict[str, np.ndarray], x: np.ndarray) -> None:
-        """The NLP's parameter in ``args``: the measured state ``x`` (7,) and the tilt the
-        real-image rows take the attitude of ``u`` less (m/s^2, V; :meth:`solve`)."""
-        args["p"][:NX] = x
-        args["p"][NX:] = self._tilt
+    def _write_p(self, p: np.ndarray, x: np.ndarray) -> None:
+        """The NLP's parameter ``p`` (NP,), in place: the measured state ``x`` (7,) and the
+        tilt the real-image rows take the attitude of ``u`` less (m/s^2, V; :meth:`solve`)."""
+        p[:NX] = x
+        p[NX:] = self._tilt
 
     def _pack(self, xs: np.ndarray, us: np.ndarray, out: np.ndarray) -> None:
         """Write the trajectory xs (N+1, 7) (x_0 is not a variable) and us (N, 4) into w."""
@@ -605,7 +605,7 @@ class RobustNMPC:
         src = self._warm_src
         saved = {key: src.res[key].copy() for key in SHIFTED}
         self._shift_warm_start(steps)
-        self._write_p(self.backend.args, x)
+        self._write_p(self.backend.args["p"], x)
         ok, _, _ = self.backend.run()
         if ok:
             self._warm_src = self.backend
@@ -714,7 +714,7 @@ class RobustNMPC:
             if backend is not self.backend:
                 for key in SHIFTED.values():
                     a[key][:] = guess[key]
-            self._write_p(a, x)
+            self._write_p(a["p"], x)
             t_run = time.perf_counter()
             ok, status_text, more = backend.run()
             took = time.perf_counter() - t_run
